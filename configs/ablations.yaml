@@ -83,7 +83,10 @@ tables:
     seeds: 3
     variants:
       - {name: stage1, kind: stage1, marks: [stage 1]}
-      - {name: finetune, kind: stage1_finetune, marks: ["(a) stage 1 + stage-2 epochs"]}
+      # Fine-tuned at lr 0.0002, a tenth of the presets' lr: restarting the one-cycle schedule at the full lr knocked the
+      # synthetic stage 1 from 46.0 to 20.5 mAP at epoch 2 of 3 (docs/BENCHMARKS.md), a control that stage 2
+      # beats for the wrong reason.
+      - {name: finetune, kind: stage1_finetune, marks: ["(a) stage 1 + stage-2 epochs"], set: [training.lr=0.0002]}
       - {name: no_history, kind: stage2, marks: ["(b) stage 2, n = 1"], set: [model.stage2.num_frames=1]}
       - name: shuffled
         kind: stage2

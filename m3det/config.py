@@ -271,8 +271,9 @@ class Stage2Config(_Strict):
     higher-scoring track winning a shared cell; false: at I_BEV,t only (the paper's literal reading)."""
     radar_encoder: RadarAwareConfig = Field(default_factory=RadarAwareConfig)
     fusion_identity_init: bool = True
-    """Start the fusion convolution as the identity on F_G,t (zero weights on the temporal channels), so the
-    stage-2 head, initialised from stage 1's, starts from stage 1's detections."""
+    """Make the fusion residual on F_G,t with BN's scale starting at zero, so stage 2 (its head initialised from
+    stage 1's) starts exactly at stage 1's detections, in training as in evaluation; false: the paper's plain
+    CBR block from a random start."""
     control_shuffle_history: bool = False
     """Control (not the method): in training and streaming, each trajectory reads another track's history steps
     (a random cycle over the frame's trajectories) while keeping its own current step, so a gain that survives

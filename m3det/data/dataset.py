@@ -61,6 +61,9 @@ class KittiLayoutDataset(ABC):
         root: the dataset root.
         config: the data config used (point feature names, frame period, clip-cut thresholds).
         load_images: decode images in :meth:`read` (False: only their size is read).
+        image_min_size: ``(width, height)`` a decoded image must keep at least; a JPEG may be decoded
+            smaller than its file (:func:`~m3det.data.sensors.read_image`). ``Calibration.image_size`` stays
+            the file's size, which P2 refers to. None: full size.
         sidecar: the root's ``clips.json`` when present (overrides the built-in clips).
         label_field2: how the second label field is read (``moving`` / ``track_id`` / ``truncated``).
         label_boxes_clipped: whether the dataset's label 2D boxes are clipped to the image.
@@ -72,6 +75,7 @@ class KittiLayoutDataset(ABC):
     root: Path
     config: DataConfig
     load_images: bool
+    image_min_size: tuple[int, int] | None = None
     sidecar: Sidecar | None
     label_field2: Field2
 
@@ -215,11 +219,10 @@ class KittiLayoutDataset(ABC):
         points = read_points(self._files["velodyne"][fid], self.point_features)
         image_path = self._files["image_2"].get(fid)
         image, size = None, None
-        if image_path is not None and self.load_images:
-            image = read_image(image_path)
-            size = (image.shape[1], image.shape[0])
-        elif image_path is not None:
+        if image_path is not None:
             size = read_image_size(image_path)
+            if self.load_images:
+                image = read_image(image_path, self.image_min_size)
         calib = self.read_calib(fid, size)
         labels, extras = None, {}
         label_path = self._files["label_2"].get(fid)

@@ -148,7 +148,7 @@ class Pipeline:
         if self.use_camera:
             if frame.image is None:
                 raise DataError(where, "model.camera is enabled but the frame has no image")
-            image, A = self._image(self._camera_image(frame), rng)
+            image, A = self._image(self._camera_image(frame), rng, frame.calib.image_size)
             input_size = (int(image.shape[-1]), int(image.shape[-2]))
             T_ir = torch.from_numpy(image_matrix_4x4(frame.calib.P2, frame.calib.T_camera_radar)).float()[None]
             img_aug = torch.from_numpy(A).float()[None]
@@ -179,10 +179,10 @@ class Pipeline:
 
     def _in_fov(self, frame: Frame, xyz: np.ndarray, where) -> np.ndarray:
         """``[N]`` mask of points in front of the camera that project inside the image."""
-        if frame.image is not None:
-            w, h = frame.image.shape[1], frame.image.shape[0]
-        elif frame.calib.image_size is not None:
+        if frame.calib.image_size is not None:      # the file's size: P2's pixels, even for a reduced decode
             w, h = frame.calib.image_size
+        elif frame.image is not None:
+            w, h = frame.image.shape[1], frame.image.shape[0]
         else:
             raise DataError(where, "data.fov_points_only needs the image size, but the frame has no image "
                                    "and its calibration no image_size")
@@ -229,16 +229,21 @@ class Pipeline:
         return torch.from_numpy(boxes[inside]).float(), torch.from_numpy(ids[inside])
 
     # ------------------------------------------------------------------------------------------ image
-    def _image(self, rgb: np.ndarray, rng: np.random.Generator) -> tuple[torch.Tensor, np.ndarray]:
-        """``[H0, W0, 3]`` uint8 -> (``[3, H, W]`` normalised float32, ``[4, 4]`` img_aug)."""
-        h0, w0 = rgb.shape[:2]
+    def _image(self, rgb: np.ndarray, rng: np.random.Generator, file_size: tuple[int, int] | None = None
+               ) -> tuple[torch.Tensor, np.ndarray]:
+        """``[H0', W0', 3]`` uint8 -> (``[3, H, W]`` normalised float32, ``[4, 4]`` img_aug).
+
+        ``file_size`` ``(W0, H0)``: the image's size in the file, which P2 refers to, when the reader decoded
+        it reduced (``[H0', W0']``); img_aug maps the file's pixels, so the reduction is part of the resize.
+        """
+        w0, h0 = file_size or (rgb.shape[1], rgb.shape[0])
         wt, ht = self.image_size or (w0, h0)
         r = rng.uniform(*self.aug.image_resize_range) if self.augment else 1.0
         new_w, new_h = max(1, int(round(wt * r))), max(1, int(round(ht * r)))
         sx, sy = new_w / w0, new_h / h0
         rgb = np.ascontiguousarray(rgb) if rgb.flags.writeable else np.array(rgb)  # readers may hand read-only arrays
         img = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(RGB_MAX)
-        if (new_w, new_h) != (w0, h0):
+        if (new_w, new_h) != (rgb.shape[1], rgb.shape[0]):
             img = F.interpolate(img[None], size=(new_h, new_w), mode="bilinear", align_corners=False,
                                 antialias=True)[0]
         img = (img - self.image_mean) / self.image_std

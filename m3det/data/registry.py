@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from m3det.config import Config, DataConfig
@@ -52,4 +53,17 @@ def open_dataset(root: str | Path, cfg: DataConfig | Config | None = None, *, da
     if kind not in READERS:
         raise DataError(root, "cannot tell the dataset type from the layout (expected radar/ for VoD or "
                               "training/velodyne for TJ4DRadSet); name it with --dataset vod|tj4d")
-    return READERS[kind](root, config=data, load_images=load_images)
+    ds = READERS[kind](root, config=data, load_images=load_images)
+    if isinstance(cfg, Config) and load_images:
+        ds.image_min_size = decode_size(cfg)
+    return ds
+
+
+def decode_size(cfg: Config) -> tuple[int, int] | None:
+    """The smallest ``(width, height)`` the pipeline can use without losing detail: ``data.image_size``
+    times the largest training resize factor (None without a fixed input size: decode in full)."""
+    if cfg.data.image_size is None:
+        return None
+    r = max(1.0, max(cfg.training.augment.image_resize_range))
+    w, h = cfg.data.image_size
+    return math.ceil(w * r), math.ceil(h * r)

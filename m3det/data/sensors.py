@@ -52,11 +52,20 @@ def read_points(path: str | Path, features: Sequence[str]) -> np.ndarray:
     return pts.astype(np.float32, copy=False)
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """``[H, W, 3]`` uint8 RGB (DataError when the file is not a readable image)."""
+def read_image(path: str | Path, min_size: tuple[int, int] | None = None) -> np.ndarray:
+    """``[H, W, 3]`` uint8 RGB (DataError when the file is not a readable image).
+
+    ``min_size`` ``(width, height)``: a JPEG may be decoded at 1/2, 1/4 or 1/8 scale (the DCT's own
+    reduction, with pixel centres kept: ``u' + 1/2 = s (u + 1/2)``) as long as the result is at least that
+    large. A network that resizes VoD's 1936 x 1216 frames to a few hundred pixels then decodes a quarter
+    of them. Other formats, and ``None``, give the full image; the file's own size is
+    :func:`read_image_size`'s.
+    """
     path = Path(path)
     try:
         with Image.open(path) as im:
+            if min_size is not None:
+                im.draft("RGB", (int(min_size[0]), int(min_size[1])))
             return np.asarray(im.convert("RGB"), dtype=np.uint8)
     except _IMAGE_ERRORS as exc:
         raise DataError(path, f"not a readable image ({exc})") from None

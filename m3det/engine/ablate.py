@@ -291,8 +291,8 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
                 cfg = Stage2Cache(cache).config_with(overrides + row + [f"training.seed={seed}"])
                 _train_or_resume(cfg, data, run_dir, "stage2", device, progress, cache=cache)
             else:  # control (a): stage 1 trained on for stage 2's epoch count
-                cfg = checkpoint_config(stage1, overrides + [f"training.seed={seed}",
-                                                             f"training.epochs={cfg1.training.stage2_epochs}"])
+                cfg = checkpoint_config(stage1, overrides + list(v.set) + [
+                    f"training.seed={seed}", f"training.epochs={cfg1.training.stage2_epochs}"])
                 _train_or_resume(cfg, data, run_dir, "stage1", device, progress, init=stage1)
             res.seeds.append(seed)
             res.figures.append(_score_run(run_dir, cfg, ds, val_ids))

@@ -168,7 +168,9 @@ def test_collate_refuses_mixed_image_sizes():
     cfg = cfg_with("data.image_size=null", "data.fov_points_only=false")
     pipe = Pipeline(cfg, train=False)
     a = pipe(frame(np.zeros((0, 7)), image=np.zeros((H, W, 3), np.uint8)))
-    b = pipe(frame(np.zeros((0, 7)), image=np.zeros((H // 2, W, 3), np.uint8)))
+    fb = frame(np.zeros((0, 7)), image=np.zeros((H // 2, W, 3), np.uint8))
+    fb.calib.image_size = (W, H // 2)          # a file of another size (not a reduced decode of the same one)
+    b = pipe(fb)
     with pytest.raises(DataError, match="data.image_size"):
         collate([a, b])
 
@@ -211,3 +213,31 @@ def test_coordinates_are_found_by_name_not_position():
     x, y = 20.0, -3.0
     np.testing.assert_allclose(s.points[0].numpy(), [0.0, 1.1 * -0.5, 1.1 * (c * x - sn * y), 1.1 * (sn * x + c * y)],
                                rtol=1e-5, atol=1e-6)
+
+
+def test_a_reduced_decode_gives_the_full_decodes_matrices_and_image():
+    """A reader may hand the image decoded at 1/2 scale (JPEG draft) while P2 refers to the file's pixels
+    (calib.image_size): the recorded matrices must not change and the network image must stay close."""
+    cfg = cfg_with("data.image_size=[80, 50]")
+    u, v = np.meshgrid(np.linspace(0, 1, W), np.linspace(0, 1, H))
+    full = (np.stack([u, v, u * v], axis=-1) * 255).astype(np.uint8)
+    half = full.reshape(H // 2, 2, W // 2, 2, 3).mean(axis=(1, 3)).round().astype(np.uint8)
+    a = Pipeline(cfg, train=False)(frame(np.zeros((0, 7)), image=full))
+    b = Pipeline(cfg, train=False)(frame(np.zeros((0, 7)), image=half))
+    # Scale 80 / 320 = 1/4 of the file's pixels either way: u' = (u + 0.5) / 4 - 0.5.
+    expected = np.array([[0.25, 0, 0, -0.375], [0, 0.25, 0, -0.375], [0, 0, 1, 0], [0, 0, 0, 1]])
+    np.testing.assert_allclose(a.img_aug[0].numpy(), expected, atol=1e-7)
+    np.testing.assert_allclose(b.img_aug[0].numpy(), expected, atol=1e-7)
+    std = float(np.mean(cfg.model.camera.image_std))
+    assert (a.image - b.image).abs().max().item() < 2.0 / 255 / std   # rounding of the half image only
+
+
+def test_fov_crop_uses_the_files_size_not_the_decoded_one():
+    cfg = cfg_with("data.fov_points_only=true")
+    cal = calib()
+    right = np.array([10.0, -2.5, 0.0])                  # projects right of the image centre, inside the file
+    u = pixel(cal, right)[0]
+    assert W / 2 < u < W - 1
+    small = np.zeros((H // 4, W // 4, 3), np.uint8)      # a reduced decode: 80 px wide
+    s = Pipeline(cfg, train=False)(frame(np.array([[*right, 0, 0, 0, 0]]), image=small))
+    assert len(s.points) == 1

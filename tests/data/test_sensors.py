@@ -91,3 +91,29 @@ def test_truncated_jpeg_fails_on_decode(tmp_path, vod_root):
     assert read_image_size(path) == (1936, 1216)  # the header is intact
     with pytest.raises(DataError, match="cut.jpg: not a readable image"):
         read_image(path)
+
+
+def _smooth_rgb(w: int, h: int) -> np.ndarray:
+    """A smooth colour ramp: JPEG's reduced (DCT-scaled) decode of it stays close to an area-averaged one."""
+    u, v = np.meshgrid(np.linspace(0, 1, w), np.linspace(0, 1, h))
+    return (np.stack([u, v, 0.5 * (u + v)], axis=-1) * 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("min_size, expected", [((320, 200), (304, 484)), ((500, 200), (608, 968)),
+                                                ((1936, 1216), (1216, 1936)), (None, (1216, 1936))])
+def test_jpeg_decodes_reduced_but_never_below_min_size(tmp_path, min_size, expected):
+    path = tmp_path / "big.jpg"
+    Image.fromarray(_smooth_rgb(1936, 1216)).save(path, quality=95)
+    img = read_image(path, min_size)
+    assert img.shape[:2] == expected
+    assert read_image_size(path) == (1936, 1216)
+    # The reduced decode looks like the full decode averaged over the reduction's blocks.
+    full = read_image(path).astype(np.float64)
+    k = 1216 // expected[0]
+    pooled = full.reshape(expected[0], k, expected[1], k, 3).mean(axis=(1, 3))
+    assert np.abs(img - pooled).mean() < 2.0
+
+
+def test_png_ignores_min_size(tmp_path):
+    Image.fromarray(_smooth_rgb(640, 400)).save(tmp_path / "a.png")
+    assert read_image(tmp_path / "a.png", (80, 50)).shape == (400, 640, 3)

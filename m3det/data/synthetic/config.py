@@ -51,8 +51,13 @@ class SynthConfig(BaseModel):
                                       ge=0.0, le=0.02)
     clip_id_gap: int = _knob(20, "dataset", "frame ids skipped between clips in the vod layout (tj4d ids "
                              "are SSFFFF: the sequence prefix separates clips)", ge=1)
-    image_width: int = _knob(640, "dataset", "image width in pixels (VoD intrinsics scaled to it)", ge=64, le=1936)
-    image_height: int = _knob(400, "dataset", "image height in pixels", ge=48, le=1216)
+    image_width: int = _knob(1936, "dataset", "written image width in pixels (VoD's; its intrinsics scaled to "
+                             "others): the labels' 2D boxes, and so the VoD protocol's 40 px filter, use it",
+                             ge=64, le=1936)
+    image_height: int = _knob(1216, "dataset", "written image height in pixels", ge=48, le=1216)
+    render_max_width: int = _knob(640, "dataset", "the camera renders at most this wide (same aspect) and the "
+                                  "image is upsampled to the written size (a full 1936 x 1216 render is 9x slower)",
+                                  ge=16, le=1936)
     jpeg_quality: int = _knob(90, "dataset", "JPEG quality of vod-layout images", ge=10, le=95)
 
     # -------------------------------------------------------------------------------------- world
@@ -144,7 +149,15 @@ class SynthConfig(BaseModel):
 
     @property
     def image_size(self) -> tuple[int, int]:
+        """``(width, height)`` of the written images (P2 and the labels refer to it)."""
         return self.image_width, self.image_height
+
+    @property
+    def render_size(self) -> tuple[int, int]:
+        """``(width, height)`` the camera renders at."""
+        if self.image_width <= self.render_max_width:
+            return self.image_size
+        return self.render_max_width, max(1, round(self.image_height * self.render_max_width / self.image_width))
 
 
 def _message(err: ValidationError, source: str) -> str:

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
+from PIL import Image
 
 from m3det.data.sequences import Clip
 from m3det.data.sidecar import SIDECAR_NAME, write_sidecar
@@ -116,6 +117,21 @@ def _road_view(world: World, k: int) -> RoadView:
     return RoadView(xy=local, heading=heading - yaw, s=s, section=world.road.section)
 
 
+def render_projection(P2: np.ndarray, image_size: tuple[int, int], render_size: tuple[int, int]) -> np.ndarray:
+    """``[3, 4]`` P2 of the render: the written image's scaled per axis, pixel centres kept
+    (``u' + 1/2 = s (u + 1/2)``), as :func:`upsample` inverts."""
+    sx, sy = render_size[0] / image_size[0], render_size[1] / image_size[1]
+    A = np.array([[sx, 0.0, 0.5 * (sx - 1.0)], [0.0, sy, 0.5 * (sy - 1.0)], [0.0, 0.0, 1.0]])
+    return A @ P2
+
+
+def upsample(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``[h, w, 3]`` uint8 -> ``[H, W, 3]`` for ``size = (W, H)``, bilinear with pixel centres kept."""
+    if (image.shape[1], image.shape[0]) == tuple(size):
+        return image
+    return np.asarray(Image.fromarray(image).resize(tuple(size), Image.BILINEAR))
+
+
 def simulate_clip(cfg: SynthConfig, plan: ClipPlan, render: bool = True) -> Iterator[SimFrame]:
     """The frames of one clip in order; ``render=False`` skips the camera (labels get occlusion -1)."""
     world_rng, radar_rng, camera_rng, _ = _clip_rng(cfg.seed, plan.index)
@@ -123,7 +139,8 @@ def simulate_clip(cfg: SynthConfig, plan: ClipPlan, render: bool = True) -> Iter
     world = make_world(cfg, t, plan.index * TRACK_ID_STRIDE, world_rng)
     state = RadarState.create(cfg, len(world.kind), len(t), radar_rng)
     P2 = projection_matrix(cfg.image_size)
-    camera = Camera(P2, VOD_T_CAMERA_RADAR, cfg.image_size) if render else None
+    camera = Camera(render_projection(P2, cfg.image_size, cfg.render_size), VOD_T_CAMERA_RADAR,
+                    cfg.render_size) if render else None
     lighting = make_lighting(plan.lighting, float(world.ego.yaw[0]), camera_rng)
     poses = radar_pose(world.ego.xy[:, 0], world.ego.xy[:, 1], world.ego.yaw)
     clip_boxes = WRITERS[cfg.layout].clip_boxes
@@ -134,7 +151,7 @@ def simulate_clip(cfg: SynthConfig, plan: ClipPlan, render: bool = True) -> Iter
         image, occlusion = None, None
         if camera is not None:
             out = camera.render(scene, _road_view(world, k), lighting, float(world.ego.yaw[k]), cfg, camera_rng)
-            image, occlusion = out.image, out.occlusion
+            image, occlusion = upsample(out.image, cfg.image_size), out.occlusion
         labels = annotate(scene, VOD_T_CAMERA_RADAR, P2, cfg.image_size, cfg.layout, occlusion, clip_boxes)
         yield SimFrame(frame_id=plan.frame_ids[k], timestamp=plan.timestamps[k], pose=poses[k], scan=scan,
                        labels=labels, scene=scene, image=image)

@@ -8,8 +8,11 @@ share a cell the higher ``track_score`` wins (ties: the lower track index), so e
 feature, whole. Cells outside the grid are not written.
 
 ``F_BEV = ReLU(BN(Conv3x3(Concat(F_BEV,s^L, F_BEV,s^G, F_BEV,t^G))))`` keeps F_G's channel count, so the stage-1
-anchor head (and its weights) applies. With ``fusion_identity_init`` the convolution starts as the identity on
-F_BEV,t^G and zero on the temporal channels.
+anchor head (and its weights) applies. With ``fusion_identity_init`` the block is residual on the current map,
+``ReLU(F_BEV,t^G + BN(Conv3x3(Concat(...))))`` with BN's scale starting at zero: F_G is non-negative (it leaves
+a ReLU), so stage 2 starts exactly as stage 1 in training as in evaluation (an identity convolution followed by
+BN does not: in training BN normalises F_G with the batch's statistics and the ReLU then halves it). The scale
+gets a gradient at the first step and the temporal path from the second.
 """
 
 from __future__ import annotations
@@ -117,16 +120,14 @@ class TemporalFusion(nn.Module):
         c_in = sum(temporal_channels) + current_channels
         self.conv = nn.Conv2d(c_in, current_channels, FUSION_KERNEL, padding=FUSION_KERNEL // 2, bias=False)
         self.norm = nn.BatchNorm2d(current_channels, eps=BN_EPS, momentum=BN_MOMENTUM)
+        self.residual = identity_init
         if identity_init:
-            with torch.no_grad():
-                self.conv.weight.zero_()
-                first = sum(temporal_channels)
-                c = torch.arange(current_channels)
-                self.conv.weight[c, first + c, FUSION_KERNEL // 2, FUSION_KERNEL // 2] = 1.0
+            nn.init.zeros_(self.norm.weight)
 
     def forward(self, current: torch.Tensor, temporal: list[torch.Tensor], traj: TrajectoryBatch) -> torch.Tensor:
         if len(temporal) != len(self.temporal_channels):
             raise ValueError(f"fusion expects {len(self.temporal_channels)} temporal features, got {len(temporal)}")
         canvases = reproject(temporal, traj, self.grid, current.shape[0], self.footprint)
         x = torch.cat([*canvases, current], dim=1)
-        return torch.relu(self.norm(self.conv(x)))
+        out = self.norm(self.conv(x))
+        return torch.relu(current + out if self.residual else out)

@@ -120,3 +120,38 @@ def test_inspect_reports_small_reprojection_error(vod_synth):
                          capture_output=True, text=True, check=True)
     err = json.loads(out.stdout)["reprojection_error_px"]
     assert err["boxes"] > 0 and err["max"] < 0.5
+
+
+def test_render_is_upsampled_onto_the_written_pixels():
+    """The camera renders small and the image is upsampled: a point must land on the same spot whether it
+    is projected with the written P2 or with the render's P2 and then carried through the upsampling."""
+    from m3det.data.synthetic.generate import render_projection, upsample
+    from m3det.data.synthetic.rig import projection_matrix
+
+    size, render = (1936, 1216), (640, 402)
+    P2 = projection_matrix(size)
+    Pr = render_projection(P2, size, render)
+    X = np.array([1.5, -0.7, 12.0, 1.0])                 # a camera-frame point
+    u, v, w = P2 @ X
+    ur, vr, wr = Pr @ X
+    sx, sy = render[0] / size[0], render[1] / size[1]
+    # Half-pixel centres: u_r + 1/2 = s (u + 1/2), by hand.
+    assert np.isclose(ur / wr, sx * (u / w + 0.5) - 0.5) and np.isclose(vr / wr, sy * (v / w + 0.5) - 0.5)
+    # A bright 5 x 5 block centred on the render pixel (ui, vi) is centred near the written pixel it maps to.
+    img = np.zeros((render[1], render[0], 3), np.uint8)
+    ui, vi = 300, 150
+    img[vi - 2:vi + 3, ui - 2:ui + 3] = 255
+    big = upsample(img, size)
+    assert big.shape == (size[1], size[0], 3)
+    ys, xs = np.nonzero(big[..., 0] > 127)
+    assert abs(xs.mean() - ((ui + 0.5) / sx - 0.5)) < 0.5 and abs(ys.mean() - ((vi + 0.5) / sy - 0.5)) < 0.5
+
+
+def test_default_labels_are_at_vods_resolution(vod_synth):
+    """The VoD protocol's 40 px height filter needs VoD's pixels: P2 and label boxes are at 1936 x 1216."""
+    base = vod_synth / "radar" / "training"
+    with Image.open(next((base / "image_2").iterdir())) as im:
+        assert im.size == (1936, 1216)
+    P2 = np.array(next(line for line in (base / "calib" / "00003.txt").read_text().splitlines()
+                       if line.startswith("P2:")).split()[1:], dtype=float)
+    assert np.isclose(P2[0], VOD_FOCAL)

@@ -10,7 +10,6 @@ from shapely.geometry import Point, box as shapely_box
 
 from m3det.models.grid import BEVGrid
 from m3det.models.m3.fusion import TemporalFusion, footprint_cells, reproject
-from m3det.models.norm import BN_EPS
 from m3det.structures import TrajectoryBatch
 
 GRID = BEVGrid.from_range([0.0, 0.0, -3.0, 10.0, 10.0, 2.0], [1.0, 1.0])  # 10 x 10 cells of 1 m
@@ -107,13 +106,23 @@ def test_reprojection_of_no_tracks_is_zero():
     assert g.shape == (2, 4, 10, 10) and not g.any()
 
 
-def test_fusion_starts_as_the_identity_on_the_current_map():
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_fusion_starts_as_the_identity_on_the_current_map(mode):
     torch.manual_seed(0)
-    fusion = TemporalFusion(6, [4, 4], GRID, footprint=True, identity_init=True).eval()
-    current = torch.relu(torch.randn(2, 6, 10, 10))
+    fusion = TemporalFusion(6, [4, 4], GRID, footprint=True, identity_init=True)
+    fusion.train(mode == "train")
+    current = torch.relu(torch.randn(2, 6, 10, 10))          # F_G leaves a ReLU: non-negative
     traj = trajectories([[5.5, 5.5, 0, 3.0, 1.0, 1.5, 0.0]], [[5, 5]], [0.9], [1])
     out = fusion(current, [torch.randn(1, 4), torch.randn(1, 4)], traj)
-    torch.testing.assert_close(out, current / math.sqrt(1 + BN_EPS))  # fresh BN: mean 0, variance 1
+    # Exactly F_G,t, with batch statistics (training) as with running ones: the residual branch starts at 0.
+    assert torch.equal(out, current)
+    # One optimiser step later the temporal features reach the map.
+    if mode == "train":
+        out.sum().backward()
+        assert fusion.norm.weight.grad.abs().sum() > 0
+        with torch.no_grad():
+            fusion.norm.weight.add_(0.1)
+        assert not torch.equal(fusion(current, [torch.randn(1, 4), torch.randn(1, 4)], traj), current)
     assert fusion.conv.in_channels == 14 and fusion.conv.out_channels == 6
     plain = TemporalFusion(6, [4], GRID, footprint=True, identity_init=False).eval()
     a = plain(current, [torch.randn(1, 4)], traj)

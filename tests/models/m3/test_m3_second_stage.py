@@ -1,6 +1,5 @@
 """The composed stage 2: shapes, switches, the two history paths, masks, the start from stage 1, parameters."""
 
-import math
 from dataclasses import replace
 
 import pytest
@@ -10,7 +9,6 @@ from m3det import config
 from m3det.errors import ConfigError
 from m3det.models.baseline import build_detector
 from m3det.models.m3.second_stage import SecondStage
-from m3det.models.norm import BN_EPS
 from m3det.structures import HistoryRadar
 
 B, S, N_STEPS, M = 2, 3, 3, 5
@@ -59,13 +57,17 @@ def test_forward_shapes_and_head_from_stage1(tiny, make_trajectories):
     assert dets.bev_index.shape[1] == 2
 
 
-def test_starts_from_stage1_detections(tiny, make_trajectories):
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_starts_from_stage1_detections(tiny, make_trajectories, mode):
     cfg, stage1 = tiny
-    model = SecondStage.from_stage1(cfg, stage1).eval()
+    model = SecondStage.from_stage1(cfg, stage1).train(mode == "train")
     stage1.eval()
     fg, fl, traj, radar = inputs(cfg, stage1.spec, make_trajectories)
     pred = model(fg[:, -1], traj, model.crop(traj, fg, fl), radar)
-    ref = stage1.head(fg[:, -1] / math.sqrt(1 + BN_EPS))  # identity fusion, fresh BN in eval mode
+    ref = stage1.head(fg[:, -1])  # the residual fusion starts at F_G,t itself, with batch statistics too
+    if mode == "train":
+        model.head.eval()       # the head's own BN layers (if any) read running statistics as stage 1's do
+        pred = model(fg[:, -1], traj, model.crop(traj, fg, fl), radar)
     torch.testing.assert_close(pred.cls_logits, ref.cls_logits)
     torch.testing.assert_close(pred.box_deltas, ref.box_deltas)
 
@@ -142,7 +144,7 @@ def test_empty_trajectory_batch(tiny):
     radar = HistoryRadar(torch.zeros(0, len(cfg.data.used_features)), torch.zeros(0, dtype=torch.long), B, S,
                          tuple(cfg.data.used_features))
     pred = model(fg[:, -1], empty, model.crop(empty, fg, fl), radar)
-    ref = stage1.eval().head(fg[:, -1] / math.sqrt(1 + BN_EPS))
+    ref = stage1.eval().head(fg[:, -1])
     torch.testing.assert_close(pred.cls_logits, ref.cls_logits)
 
 
