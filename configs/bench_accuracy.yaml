@@ -10,7 +10,8 @@ vod:
   overrides: [training.num_threads=1]
 tj4d:
   preset: tj4d
-  synth: {clips: 12, frames: 80, layout: tj4d}
+  # TJ4DRadSet's protocol has no pixel-height filter, so the small 640 x 400 PNG suffices (PNGs decode in full)
+  synth: {clips: 12, frames: 80, layout: tj4d, image_width: 640, image_height: 400}
   overrides:                         # the synthetic preset's small model on TJ4D's range, classes and anchors
     - training.num_threads=1
     - training.val_split=test          # the synthetic TJ4D layout holds its clips out as `test`, like TJ4DRadSet

@@ -80,6 +80,7 @@ tracking:
   giou_thr_high: 0.0
   max_candidates: 5
   max_age: 2
+  birth_score_threshold: 0.3         # births from confident detections only; the low ones still match tracks
   world_frame: pose
 training:
   batch_size: 4

@@ -342,8 +342,11 @@ class TrackingConfig(_Strict):
     difference of two noisy positions (docs/TRACKING.md)."""
     min_hits: int = Field(1, ge=1)
     """Matched frames a track needs to turn from ``birth`` to ``alive`` (ImmortalTracker: 1)."""
-    birth_score_threshold: float = Field(0.0, ge=0, le=1)
-    """An unmatched detection starts a track only if its score is at least max(score_threshold, this)."""
+    birth_score_threshold: float = Field(0.3, ge=0, le=1)
+    """An unmatched detection starts a track only if its score is at least max(score_threshold, this); detections
+    down to score_threshold still match and update existing tracks (SimpleTrack's two thresholds). 0.3: the demo's
+    stage-2 mAP is not below that of births from every detection (0.4 and up lose pedestrians), the tracker
+    benchmark is no worse, and the tracker no longer fills max_tracks with low-score births (docs/BENCHMARKS.md)."""
     candidates_include_reference: bool = False
     """Put the matched detection into the candidate set even when its GIoU is not above giou_thr_high or it is
     outside the top max_candidates (the paper's literal reading: no)."""

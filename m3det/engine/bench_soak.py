@@ -140,7 +140,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = list(args.overrides or [])
     if args.checkpoint is None and not any(s.startswith("model.head.init_prior=") for s in overrides):
         overrides[:0] = [f"model.head.init_prior={UNTRAINED_PRIOR}", f"model.head.nms_post_max={UNTRAINED_DETECTIONS}",
-                         f"model.head.nms_pre_max={UNTRAINED_NMS_CANDIDATES}"]
+                         f"model.head.nms_pre_max={UNTRAINED_NMS_CANDIDATES}",
+                         "tracking.birth_score_threshold=0"]  # the ~0.2 detections start tracks too
     cfg = config_mod.load(args.config or "tiny", overrides)
     if cfg.training.num_threads:
         torch.set_num_threads(cfg.training.num_threads)

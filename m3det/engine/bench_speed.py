@@ -83,9 +83,11 @@ class SpeedResult:
 
 
 def random_load_overrides(dets_per_frame: int) -> list[str]:
-    """``--set`` overrides making untrained weights hand ``dets_per_frame`` detections a frame to the tracker."""
+    """``--set`` overrides making untrained weights hand ``dets_per_frame`` detections a frame to the tracker,
+    every one of them able to start a track (their scores sit near the prior, below a trained model's
+    ``tracking.birth_score_threshold``)."""
     return [f"model.head.init_prior={RANDOM_LOAD_PRIOR}", f"model.head.nms_post_max={dets_per_frame}",
-            f"model.head.nms_pre_max={RANDOM_LOAD_PRE_NMS * dets_per_frame}"]
+            f"model.head.nms_pre_max={RANDOM_LOAD_PRE_NMS * dets_per_frame}", "tracking.birth_score_threshold=0"]
 
 
 def synthetic_clip(cfg: Config, frames: int, root: Path, seed: int = 0) -> list[Frame]:
@@ -168,7 +170,7 @@ def measure_speed(model, frames: Sequence[Frame], cfg: Config, device: torch.dev
             t1.append((b - a) * MS)
             t2.append((c - b) * MS)
             tn.append((d - c + c - b) * MS)
-            tracks.append(len(model.clip_tracker.tracker))  # live tracks: the trajectories stage 2 refines
+            tracks.append(len(model.clip_tracker.tracker))  # live tracks (stage 2 refines those matched or just missed)
     s1, s2, sn = statistics.median(t1), statistics.median(t2), statistics.median(tn)
     return SpeedResult(preset=cfg.name, device=str(device), threads=torch.get_num_threads(), frames=len(t1),
                        warmup=warmup, num_frames=n, stage1_ms=round(s1, 2), stage2_ms=round(s2, 2),

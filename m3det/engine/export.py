@@ -431,7 +431,8 @@ class Stage2Graph(_Graph):
         H, W = m.fusion.grid.shape
         canvases = [scatter_rows(v[x["fusion_track"]], x["fusion_cell"], B * H * W).view(B, H, W, -1)
                     .permute(0, 3, 1, 2) for v in temporal]
-        fused = torch.relu(m.fusion.norm(m.fusion.conv(torch.cat([*canvases, current], dim=1))))
+        out = m.fusion.norm(m.fusion.conv(torch.cat([*canvases, current], dim=1)))
+        fused = torch.relu(current + out if m.fusion.residual else out)
         pred = m.head(fused)
         return pred.cls_logits, pred.box_deltas, pred.dir_logits, *temporal
 

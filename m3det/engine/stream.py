@@ -235,8 +235,9 @@ class M3Detector(nn.Module):
 
     def step(self, frame: Frame) -> Detections:
         """Detect one frame online from it and the memory bank: stage 2's decoded detections in the frame's radar
-        frame, kept down to ``model.head.tracker_score_threshold`` (``.above(model.head.score_threshold)`` is the
-        evaluated set). Frames of a clip must come in time order; another clip or a time gap resets the stream."""
+        frame, down to ``model.head.score_threshold`` (the evaluated set; stage 1's detections, which the tracker
+        reads, go down to ``model.head.tracker_score_threshold``). Frames of a clip must come in time order;
+        another clip or a time gap resets the stream."""
         was_training = self.training
         self.eval()
         try:

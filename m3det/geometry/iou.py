@@ -191,8 +191,11 @@ def _pair_hull_area(pts: Tensor) -> Tensor:
     by_y = flat[..., 1].argsort(dim=1, stable=True)
     order = by_y.gather(1, flat[..., 0].gather(1, by_y).argsort(dim=1, stable=True))
     swept = flat.gather(1, order[..., None].expand_as(flat))
-    twice = (_chain_twice_area(rel, order, *_hull_chain(swept))
-             + _chain_twice_area(rel, order.flip(1), *_hull_chain(swept.flip(1))))
+    # both chains in one batched pass (rows are independent; the pass's cost is per call, not per row)
+    stack, size = _hull_chain(torch.cat([swept, swept.flip(1)]))
+    n = len(swept)
+    twice = (_chain_twice_area(rel, order, stack[:n], size[:n])
+             + _chain_twice_area(rel, order.flip(1), stack[n:], size[n:]))
     return 0.5 * twice
 
 
@@ -317,7 +320,14 @@ def giou_3d_aligned(a: Tensor, b: Tensor) -> Tensor:
     if len(a) == 0:
         return a.new_zeros(0)
     idx = torch.arange(len(a), device=a.device)
-    inter_bev = _over_pairs(_pair_intersection, a, b, idx, idx, "giou_3d_aligned")
+    # as bev_intersection_area: only pairs whose circumscribed circles overlap can intersect
+    xa, ya, la, wa, _ = _bev_params(a, "giou_3d_aligned")
+    xb, yb, lb, wb, _ = _bev_params(b, "giou_3d_aligned")
+    reach = 0.5 * torch.sqrt(la**2 + wa**2) + 0.5 * torch.sqrt(lb**2 + wb**2)
+    near = idx[(xa - xb) ** 2 + (ya - yb) ** 2 <= reach**2]
+    inter_bev = a.new_zeros(len(a))
+    if len(near):
+        inter_bev = inter_bev.index_put((near,), _over_pairs(_pair_intersection, a, b, near, near, "giou_3d_aligned"))
     hull = _over_pairs(_hull_of_pair, a, b, idx, idx, "giou_3d_aligned")
     return _giou_from_parts(a, b, inter_bev, hull)
 

@@ -26,6 +26,7 @@ __all__ = [
     "GIOU_TOL",
     "Association",
     "giou_matrix",
+    "giou_pairs",
     "hungarian_match",
     "select_candidates",
     "associate",
@@ -45,6 +46,19 @@ def giou_matrix(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
     if len(a) == 0 or len(b) == 0:
         return np.zeros((len(a), len(b)))
     out = giou_3d(torch.from_numpy(a), torch.from_numpy(b))
+    return out.detach().cpu().numpy().astype(np.float64)
+
+
+def giou_pairs(boxes_a: np.ndarray, boxes_b: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
+    """``[P]`` GIoU-3D of the pairs ``(boxes_a[ia], boxes_b[ib])``: the entries of :func:`giou_matrix` at those
+    pairs, bit for bit, in one batched call (however many blocks the pairs come from)."""
+    from m3det.geometry.iou import giou_3d_aligned
+
+    if len(ia) == 0:
+        return np.zeros(0)
+    a = np.ascontiguousarray(np.asarray(boxes_a, dtype=np.float64).reshape(-1, 7)[ia])
+    b = np.ascontiguousarray(np.asarray(boxes_b, dtype=np.float64).reshape(-1, 7)[ib])
+    out = giou_3d_aligned(torch.from_numpy(a), torch.from_numpy(b))
     return out.detach().cpu().numpy().astype(np.float64)
 
 
@@ -138,10 +152,16 @@ def associate(det_boxes: np.ndarray, det_scores: np.ndarray, det_labels: np.ndar
     match_giou = np.full(n_trk, np.nan)
     cand = np.full((n_trk, m), -1, dtype=np.int64)
     cand_giou = np.full((n_trk, m), np.nan)
-    for cls in np.intersect1d(det_labels, track_labels):
-        d = np.flatnonzero(det_labels == cls)
-        t = np.flatnonzero(track_labels == cls)
-        g = giou_matrix(det_boxes[d], pred_boxes[t])
+    blocks = [(np.flatnonzero(det_labels == cls), np.flatnonzero(track_labels == cls))
+              for cls in np.intersect1d(det_labels, track_labels)]
+    # every class's [D_c, T_c] block (row-major) in one GIoU call: its cost is mostly per call, not per pair
+    none = np.zeros(0, dtype=np.int64)
+    flat = giou_pairs(det_boxes, pred_boxes, np.concatenate([none] + [np.repeat(d, len(t)) for d, t in blocks]),
+                      np.concatenate([none] + [np.tile(t, len(d)) for d, t in blocks]))
+    start = 0
+    for d, t in blocks:
+        g = flat[start:start + len(d) * len(t)].reshape(len(d), len(t))
+        start += len(d) * len(t)
         local = hungarian_match(g, cfg.giou_thr_low, cfg.gating)
         ok = local >= 0
         match[t[ok]] = d[local[ok]]

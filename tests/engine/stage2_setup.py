@@ -25,6 +25,7 @@ OVERRIDES = [
     "model.head.init_prior=0.2", "model.head.nms_pre_max=48", "model.head.nms_post_max=12",
     "model.head.nms_threshold=0.3", "model.stage2.fusion_identity_init=false", "cache.dtype=float32",
     "training.eval_batch_size=1", "training.num_threads=1", "training.val_every=10", "training.log_every=1",
+    "tracking.birth_score_threshold=0",  # the ~0.2 detections start tracks (the default 0.3 is for trained models)
 ]
 
 

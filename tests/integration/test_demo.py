@@ -22,7 +22,7 @@ TINY_DEMO = {
     "workers": 1,
     "overrides": ["training.num_threads=1", "model.head.init_prior=0.2", "model.head.nms_pre_max=48",
                   "model.head.nms_post_max=12", "model.head.nms_threshold=0.3",
-                  "evaluation.distance_bins=[0, 15, 30, 60]"],
+                  "evaluation.distance_bins=[0, 15, 30, 60]", "tracking.birth_score_threshold=0"],
     "stage1": ["training.max_steps=2"],
     "stage2": ["training.max_steps=2"],
     "report": {"bev_frames": 2, "image_frames": 1, "trajectory_frames": 3},

@@ -21,7 +21,7 @@ OVERRIDES = [
     "model.head.init_prior=0.2", "model.head.nms_pre_max=48", "model.head.nms_post_max=12",
     "model.head.nms_threshold=0.3", "model.stage2.fusion_identity_init=false", "cache.dtype=float32",
     "training.eval_batch_size=1", "training.num_threads=1", "training.val_every=10", "training.log_every=1",
-    "training.freeze_bn=true",
+    "training.freeze_bn=true", "tracking.birth_score_threshold=0",
 ]
 SETS = [a for o in OVERRIDES for a in ("--set", o)]
 STAGE2_STEPS = 6  # 12 train frames, batch 2, training.stage2_epochs 1 (tiny)

@@ -23,7 +23,8 @@ from m3det.data.pipeline import Pipeline, camera_dropped
 from m3det.errors import DataError
 
 OVERRIDES = ["model.head.init_prior=0.2", "model.head.nms_pre_max=48", "model.head.nms_post_max=12",
-             "training.num_threads=1"]
+             "training.num_threads=1",
+             "tracking.birth_score_threshold=0"]  # the ~0.2 detections start tracks (0.3 is for trained models)
 FRAMES = 10
 PERIOD_S = 0.1
 

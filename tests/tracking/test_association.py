@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from m3det.config import TrackingConfig
-from m3det.tracking.association import associate, giou_matrix, hungarian_match, select_candidates
+from m3det.tracking.association import associate, giou_matrix, giou_pairs, hungarian_match, select_candidates
 
 
 def b(x=0.0, y=0.0, z=0.0, l=1.0, w=1.0, h=1.0, yaw=0.0):
@@ -184,3 +184,26 @@ def test_l3_class_isolation():
                   np.array([1, 0]), cfg)
     assert a.match.tolist() == [1, 0]
     np.testing.assert_allclose(a.match_giou, [1.0, 1.0])
+
+
+def test_giou_pairs_are_the_matrix_entries_bit_for_bit():
+    """associate() computes every class's block in one call of giou_pairs: the same values as giou_matrix."""
+    rng = np.random.default_rng(7)
+
+    def boxes(n):
+        out = np.zeros((n, 7))
+        out[:, 0], out[:, 1], out[:, 2] = rng.uniform(0, 40, n), rng.uniform(-20, 20, n), rng.uniform(-1, 1, n)
+        out[:, 3:6] = rng.uniform(0.3, 5.0, (n, 3))
+        out[:, 6] = rng.uniform(-math.pi, math.pi, n)
+        return out
+
+    dets, preds = boxes(40), boxes(25)
+    dets[:20, :2] = preds[:20, :2] + rng.normal(0, 0.4, (20, 2))  # overlapping pairs too
+    dets[20:25] = preds[:5]                                       # and identical ones
+    full = giou_matrix(dets, preds)
+    ia, ib = np.nonzero(rng.uniform(size=full.shape) < 0.4)
+    ia, ib = np.concatenate([ia, np.arange(25)]), np.concatenate([ib, np.arange(25) % 20])  # + near pairs
+    got = giou_pairs(dets, preds, ia, ib)
+    assert np.array_equal(got, full[ia, ib])
+    assert (got > 0).sum() >= 10 and (got < -0.5).any()
+    assert giou_pairs(dets, preds, ia[:0], ib[:0]).shape == (0,)

@@ -96,20 +96,24 @@ def _score(root, tmp_path, *extra):
 def test_track_scores_against_track_ids(tj4d_root, tmp_path):
     root = tmp_path / "tiny"
     _tiny_dataset(root, tj4d_root, gt_ids=[7, 3])
-    res = _score(root, tmp_path)
+    # the false positive scores 0.1, below the default birth threshold (0.3): it starts no track
+    car = _score(root, tmp_path)["metrics"]["Car"]
+    assert car["MOTA"] == 1.0 and car["false_positives"] == 0 and car["num_objects"] == 20
+    res = _score(root, tmp_path, "--set", "tracking.birth_score_threshold=0")
     car = res["metrics"]["Car"]
     # 20 labelled boxes; car B's miss on frame 3 is covered by its coasted prediction (it moves 0.05 m a frame,
-    # well inside the 1 m match distance); the false positive is output on its birth frame and coasted for
-    # max_age = 2 frames: 3 false positives
+    # well inside the 1 m match distance); with births from every detection the false positive is output on its
+    # birth frame and coasted for max_age = 2 frames: 3 false positives
     assert car["num_objects"] == 20 and car["misses"] == 0 and car["id_switches"] == 0
     assert car["false_positives"] == 3
     assert car["MOTA"] == pytest.approx(1 - 3 / 20)
     assert res["metrics"]["Pedestrian"]["MOTA"] is None  # no ground truth of that class
     # the false positive's track scores 0.1: a track-score floor removes it
-    car = _score(root, tmp_path, "--min-track-score", "0.5")["metrics"]["Car"]
+    floor = _score(root, tmp_path, "--set", "tracking.birth_score_threshold=0", "--min-track-score", "0.5")
+    car = floor["metrics"]["Car"]
     assert car["MOTA"] == 1.0 and car["IDF1"] == 1.0 and car["false_positives"] == 0
     # other ground-truth ids change nothing in the tracks (they never reach the tracker)
     root2 = tmp_path / "tiny2"
     _tiny_dataset(root2, tj4d_root, gt_ids=[1, 99])
-    res2 = _score(root2, tmp_path)
+    res2 = _score(root2, tmp_path, "--set", "tracking.birth_score_threshold=0")
     assert res2["clips"] == res["clips"]

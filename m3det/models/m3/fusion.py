@@ -20,13 +20,14 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from m3det.models.grid import BEVGrid
 from m3det.models.norm import BN_EPS, BN_MOMENTUM
 from m3det.structures import TrajectoryBatch
 
-__all__ = ["footprint_cells", "reproject", "TemporalFusion", "FUSION_KERNEL"]
+__all__ = ["footprint_cells", "reprojection_cells", "reproject", "sparse_conv", "TemporalFusion", "FUSION_KERNEL"]
 
 FUSION_KERNEL = 3
 """The CBR convolution's kernel (3x3, as BEVFusion's ConvFuser)."""
@@ -78,9 +79,10 @@ def footprint_cells(boxes: torch.Tensor, centre_index: torch.Tensor, grid: BEVGr
     return key // (H * W), (key // W) % H, key % W
 
 
-def reproject(values: list[torch.Tensor], traj: TrajectoryBatch, grid: BEVGrid, batch_size: int,
-              footprint: bool) -> list[torch.Tensor]:
-    """Write ``[R, C_k]`` track features onto ``[B, C_k, H, W]`` zero canvases (one per entry of ``values``)."""
+def reprojection_cells(traj: TrajectoryBatch, grid: BEVGrid, batch_size: int, footprint: bool
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cells the tracks write and which track wins each: ``(cell [P], track [P])`` int64, ``cell`` the flat
+    index ``(b * H + row) * W + col`` into ``[B, H, W]``, every cell once."""
     H, W = grid.shape
     R = traj.num_trajectories
     track, row, col = footprint_cells(traj.current_box, traj.current_index, grid, footprint)
@@ -92,7 +94,14 @@ def reproject(values: list[torch.Tensor], traj: TrajectoryBatch, grid: BEVGrid, 
     best = torch.full((batch_size * H * W,), -1, dtype=torch.int64, device=cell.device)
     best = best.scatter_reduce(0, cell, priority[track], reduce="amax", include_self=True)
     win = priority[track] == best[cell]
-    cell, track = cell[win], track[win]  # every cell once now: the write below is deterministic
+    return cell[win], track[win]  # every cell once now: a write of them is deterministic
+
+
+def reproject(values: list[torch.Tensor], traj: TrajectoryBatch, grid: BEVGrid, batch_size: int,
+              footprint: bool) -> list[torch.Tensor]:
+    """Write ``[R, C_k]`` track features onto ``[B, C_k, H, W]`` zero canvases (one per entry of ``values``)."""
+    H, W = grid.shape
+    cell, track = reprojection_cells(traj, grid, batch_size, footprint)
     out = []
     for v in values:
         canvas = v.new_zeros(batch_size * H * W, v.shape[-1])
@@ -127,7 +136,70 @@ class TemporalFusion(nn.Module):
     def forward(self, current: torch.Tensor, temporal: list[torch.Tensor], traj: TrajectoryBatch) -> torch.Tensor:
         if len(temporal) != len(self.temporal_channels):
             raise ValueError(f"fusion expects {len(self.temporal_channels)} temporal features, got {len(temporal)}")
-        canvases = reproject(temporal, traj, self.grid, current.shape[0], self.footprint)
-        x = torch.cat([*canvases, current], dim=1)
-        out = self.norm(self.conv(x))
+        if self.training:
+            canvases = reproject(temporal, traj, self.grid, current.shape[0], self.footprint)
+            x = torch.cat([*canvases, current], dim=1)
+            out = self.conv(x)
+        else:
+            out = self._conv_sparse(current, temporal, traj)
+        out = self.norm(out)
         return torch.relu(current + out if self.residual else out)
+
+    def _conv_sparse(self, current: torch.Tensor, temporal: list[torch.Tensor], traj: TrajectoryBatch
+                     ) -> torch.Tensor:
+        """``self.conv`` of the concatenated canvases and F_G,t without building the canvases (inference).
+
+        The convolution is linear in its input channels: the current map's share is a dense convolution with
+        the current channels' weights, the canvases' share is non-zero only within the kernel's reach of the
+        few written cells (:func:`sparse_conv`). Equal to the dense path up to float rounding.
+        """
+        c_t = sum(self.temporal_channels)
+        weight = self.conv.weight
+        out = F.conv2d(current, weight[:, c_t:], padding=FUSION_KERNEL // 2)
+        cell, track = reprojection_cells(traj, self.grid, current.shape[0], self.footprint)
+        if len(cell) == 0 or c_t == 0:
+            return out
+        feats = torch.cat([v[track] for v in temporal], dim=1).to(out.dtype)  # [P, C_t]
+        target, value = sparse_conv(feats, cell, weight[:, :c_t].to(out.dtype), self.grid.shape, current.shape[0])
+        flat = out.view(out.shape[0], out.shape[1], -1)  # [B, C, H * W]
+        hw = self.grid.shape[0] * self.grid.shape[1]
+        b, pos = target // hw, target % hw
+        flat[b, :, pos] += value  # every target once: deterministic
+        return out
+
+
+def sparse_conv(feats: torch.Tensor, cell: torch.Tensor, weight: torch.Tensor, shape: tuple[int, int],
+                batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A zero-padded, stride-1 cross-correlation of a map that is zero except at a few cells, at the output
+    cells it reaches.
+
+    Args:
+        feats: ``[P, C_in]`` the input's values at ``cell`` (distinct flat indexes ``(b * H + row) * W + col``).
+        weight: ``[C_out, C_in, k, k]`` with k odd (``torch.nn.functional.conv2d``'s layout and padding k // 2).
+        shape: (H, W).
+    Returns:
+        ``(target [Q], value [Q, C_out])``: the distinct flat output cells within the kernel's reach of ``cell``
+        (ascending) and the convolution there; it is zero at every other cell.
+    """
+    H, W = shape
+    k = weight.shape[-1]
+    half = k // 2
+    device = cell.device
+    b, row, col = cell // (H * W), (cell // W) % H, cell % W
+    offs = torch.arange(-half, half + 1, device=device)
+    o_row = (row[:, None, None] + offs[None, :, None]).expand(-1, k, k)
+    o_col = (col[:, None, None] + offs[None, None, :]).expand(-1, k, k)
+    inside = (o_row >= 0) & (o_row < H) & (o_col >= 0) & (o_col < W)
+    target = torch.unique(((b[:, None, None] * H + o_row) * W + o_col)[inside])  # [Q]
+    # which input row (or the zero row P) each output cell reads at each kernel tap
+    lookup = torch.full((batch_size * H * W,), len(cell), dtype=torch.int64, device=device)
+    lookup[cell] = torch.arange(len(cell), device=device)
+    tb, t_row, t_col = target // (H * W), (target // W) % H, target % W
+    i_row = t_row[:, None, None] + offs[None, :, None]  # output (r, c) reads input (r + i - half, c + j - half)
+    i_col = t_col[:, None, None] + offs[None, None, :]
+    ok = (i_row >= 0) & (i_row < H) & (i_col >= 0) & (i_col < W)
+    src = lookup[((tb[:, None, None] * H + i_row.clamp(0, H - 1)) * W + i_col.clamp(0, W - 1))]
+    src = torch.where(ok, src, torch.full_like(src, len(cell)))  # [Q, k, k]
+    padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])])
+    value = torch.einsum("qijc,ocij->qo", padded[src], weight)
+    return target, value

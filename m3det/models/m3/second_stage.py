@@ -115,7 +115,14 @@ class SecondStage(nn.Module):
         return self.head.loss(pred, gt_boxes, gt_labels, gt_valid)
 
     def detect(self, pred: HeadPredictions, score_threshold: float | None = None) -> Detections:
-        return self.head.detect(pred, score_threshold)
+        """Stage 2's detections, decoded down to ``model.head.score_threshold`` (the evaluated set) by default.
+
+        Stage 1 decodes down to the permissive ``tracker_score_threshold`` because the tracker reads its boxes;
+        stage 2's boxes are the output and feed nothing. Greedy NMS keeps a box by looking only at higher-scoring
+        boxes, so the boxes above ``score_threshold`` are the same either way, and NMS skips the many low ones.
+        """
+        thr = self.head.cfg.score_threshold if score_threshold is None else score_threshold
+        return self.head.detect(pred, thr)
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per module (the enabled ones) and ``total``."""

@@ -132,3 +132,49 @@ def test_fusion_starts_as_the_identity_on_the_current_map(mode):
     assert diff[1, 4:7, 3:8].sum() > 0 and diff[0].sum() == 0 and diff[1, :3].sum() == 0
     with pytest.raises(ValueError, match="expects 1 temporal"):
         plain(current, [], traj)
+
+
+@pytest.mark.parametrize("residual", [False, True])
+def test_inference_convolution_equals_the_dense_one(residual):
+    """Inference convolves only around the written cells; the reference is F.conv2d over the full canvases."""
+    torch.manual_seed(1)
+    fusion = TemporalFusion(6, [4, 3], GRID, footprint=True, identity_init=residual)
+    with torch.no_grad():  # trained-looking weights and statistics (identity_init zeroes BN's scale)
+        fusion.norm.weight.uniform_(0.5, 1.5)
+        fusion.norm.bias.uniform_(-0.2, 0.2)
+        fusion.norm.running_mean.uniform_(-0.5, 0.5)
+        fusion.norm.running_var.uniform_(0.5, 2.0)
+    fusion.eval()
+    boxes = [[0.4, 0.4, 0, 2.0, 1.0, 1.5, 0.3],   # the grid's corner: taps outside the map
+             [9.6, 5.5, 0, 3.0, 1.0, 1.5, 1.2],   # its right edge
+             [5.5, 5.5, 0, 3.0, 1.0, 1.5, 0.0],
+             [5.8, 5.2, 0, 2.0, 2.0, 1.5, 0.7],   # overlaps the previous one (the higher score wins a cell)
+             [5.5, 5.5, 0, 3.0, 1.0, 1.5, 0.0]]   # sample 1
+    centre = [[0, 0], [5, 9], [5, 5], [5, 5], [5, 5]]
+    traj = trajectories(boxes, centre, [0.9, 0.5, 0.4, 0.8, 0.7], [0, 0, 0, 0, 1])
+    current = torch.relu(torch.randn(2, 6, 10, 10))
+    temporal = [torch.randn(5, 4), torch.randn(5, 3)]
+    canvases = reproject(temporal, traj, GRID, batch_size=2, footprint=True)
+    dense = torch.nn.functional.conv2d(torch.cat([*canvases, current], 1), fusion.conv.weight, padding=1)
+    bn = fusion.norm
+    dense = (dense - bn.running_mean[:, None, None]) / torch.sqrt(bn.running_var[:, None, None] + bn.eps)
+    dense = dense * bn.weight[:, None, None] + bn.bias[:, None, None]
+    want = torch.relu(current + dense if residual else dense)
+    with torch.no_grad():
+        got = fusion(current, temporal, traj)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    # the training path (dense) gives the same map
+    fusion.train()
+    fusion.norm.eval()  # running statistics, as above
+    with torch.no_grad():
+        torch.testing.assert_close(fusion(current, temporal, traj), want, rtol=1e-5, atol=1e-5)
+    # no tracks: only the current map's share
+    fusion.eval()
+    empty = TrajectoryBatch.empty(1, 1)
+    with torch.no_grad():
+        got0 = fusion(current, [torch.zeros(0, 4), torch.zeros(0, 3)], empty)
+    dense0 = torch.nn.functional.conv2d(torch.cat([torch.zeros(2, 7, 10, 10), current], 1), fusion.conv.weight,
+                                        padding=1)
+    dense0 = (dense0 - bn.running_mean[:, None, None]) / torch.sqrt(bn.running_var[:, None, None] + bn.eps)
+    dense0 = dense0 * bn.weight[:, None, None] + bn.bias[:, None, None]
+    torch.testing.assert_close(got0, torch.relu(current + dense0 if residual else dense0), rtol=1e-5, atol=1e-5)

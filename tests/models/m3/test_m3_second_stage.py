@@ -202,3 +202,24 @@ def test_runs_on_cuda_when_available(tiny, make_trajectories):
     gpu = model(fg[:, -1].to(dev), traj.to(dev), model.crop(traj.to(dev), fg.to(dev), fl.to(dev)), radar.to(dev))
     torch.testing.assert_close(gpu.cls_logits.cpu(), cpu.cls_logits, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(gpu.box_deltas.cpu(), cpu.box_deltas, atol=1e-4, rtol=1e-4)
+
+
+def test_output_threshold_keeps_the_evaluated_set(tiny, make_trajectories):
+    """Stage 2 decodes down to the evaluation threshold: the same boxes above it as decoding down to the
+    tracker's permissive threshold and cutting afterwards (greedy NMS only looks at higher-scoring boxes)."""
+    cfg, stage1 = tiny
+    model = SecondStage.from_stage1(cfg, stage1).eval()
+    fg, fl, traj, radar = inputs(cfg, stage1.spec, make_trajectories)
+    pred = model(fg[:, -1], traj, model.crop(traj, fg, fl), radar)
+    g = torch.Generator().manual_seed(3)
+    pred = replace(pred, cls_logits=torch.randn(pred.cls_logits.shape, generator=g) * 1.2 - 5.5,
+                   box_deltas=torch.randn(pred.box_deltas.shape, generator=g) * 0.3)
+    head = cfg.model.head
+    assert head.tracker_score_threshold < head.score_threshold
+    got = model.detect(pred)
+    wide = model.head.detect(pred, head.tracker_score_threshold)
+    want = wide.above(head.score_threshold)
+    assert len(want) > 0 and len(wide) > len(want)  # the low band is populated, and dropped
+    assert (got.scores >= head.score_threshold).all()
+    for k in ("boxes", "scores", "labels", "bev_index", "batch_index"):
+        assert torch.equal(getattr(got, k), getattr(want, k)), k
