@@ -17,7 +17,7 @@ import numpy as np
 from m3det.config import Config, DataConfig
 from m3det.data.calib import read_calib
 from m3det.data.labels import Field2, KittiLabels, read_labels, to_boxes3d
-from m3det.data.sensors import points_in_file, read_image, read_image_size, read_points
+from m3det.data.sensors import points_in_file, read_image_size, read_image_with_size, read_points
 from m3det.data.sequences import Clip, cut_clip, sort_clips
 from m3det.data.sidecar import Sidecar, find_sidecar
 from m3det.errors import ConfigError, DataError
@@ -219,10 +219,10 @@ class KittiLayoutDataset(ABC):
         points = read_points(self._files["velodyne"][fid], self.point_features)
         image_path = self._files["image_2"].get(fid)
         image, size = None, None
-        if image_path is not None:
+        if image_path is not None and self.load_images:
+            image, size = read_image_with_size(image_path, self.image_min_size)
+        elif image_path is not None:
             size = read_image_size(image_path)
-            if self.load_images:
-                image = read_image(image_path, self.image_min_size)
         calib = self.read_calib(fid, size)
         labels, extras = None, {}
         label_path = self._files["label_2"].get(fid)

@@ -10,7 +10,7 @@ from PIL import Image
 
 from m3det.errors import DataError
 
-__all__ = ["read_points", "points_in_file", "read_image", "read_image_size"]
+__all__ = ["read_points", "points_in_file", "read_image", "read_image_with_size", "read_image_size"]
 
 FLOAT32_BYTES = 4
 # Pillow raises these for unreadable, truncated or unknown image data.
@@ -53,20 +53,27 @@ def read_points(path: str | Path, features: Sequence[str]) -> np.ndarray:
 
 
 def read_image(path: str | Path, min_size: tuple[int, int] | None = None) -> np.ndarray:
+    """See :func:`read_image_with_size` (the image only)."""
+    return read_image_with_size(path, min_size)[0]
+
+
+def read_image_with_size(path: str | Path, min_size: tuple[int, int] | None = None
+                         ) -> tuple[np.ndarray, tuple[int, int]]:
     """``[H, W, 3]`` uint8 RGB (DataError when the file is not a readable image).
 
     ``min_size`` ``(width, height)``: a JPEG may be decoded at 1/2, 1/4 or 1/8 scale (the DCT's own
     reduction, with pixel centres kept: ``u' + 1/2 = s (u + 1/2)``) as long as the result is at least that
     large. A network that resizes VoD's 1936 x 1216 frames to a few hundred pixels then decodes a quarter
-    of them. Other formats, and ``None``, give the full image; the file's own size is
-    :func:`read_image_size`'s.
+    of them. Other formats, and ``None``, give the full image. Returns the image and the file's own
+    ``(width, height)`` (P2's pixels), read from the same open file.
     """
     path = Path(path)
     try:
         with Image.open(path) as im:
+            size = (int(im.width), int(im.height))
             if min_size is not None:
                 im.draft("RGB", (int(min_size[0]), int(min_size[1])))
-            return np.asarray(im.convert("RGB"), dtype=np.uint8)
+            return np.asarray(im.convert("RGB"), dtype=np.uint8), size
     except _IMAGE_ERRORS as exc:
         raise DataError(path, f"not a readable image ({exc})") from None
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from m3det.data.sensors import points_in_file, read_image, read_image_size, read_points
+from m3det.data.sensors import points_in_file, read_image, read_image_size, read_image_with_size, read_points
 from m3det.data.vod import VOD_POINT_FEATURES
 from m3det.errors import DataError
 
@@ -107,6 +107,8 @@ def test_jpeg_decodes_reduced_but_never_below_min_size(tmp_path, min_size, expec
     img = read_image(path, min_size)
     assert img.shape[:2] == expected
     assert read_image_size(path) == (1936, 1216)
+    same, size = read_image_with_size(path, min_size)       # one open: the decode and the file's own size
+    assert size == (1936, 1216) and np.array_equal(same, img)
     # The reduced decode looks like the full decode averaged over the reduction's blocks.
     full = read_image(path).astype(np.float64)
     k = 1216 // expected[0]
