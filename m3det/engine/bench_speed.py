@@ -3,12 +3,14 @@
 Three timings per frame of one clip, interleaved in one process (so load on a shared machine hits them alike), with
 a fixed torch thread count, medians over the frames after the warm-up:
 
-* ``stage1``: the eval pipeline, collate and stage 1 with decoding and NMS on the frame alone (a single-frame
-  detector's whole cost);
-* ``stage2``: :meth:`~m3det.engine.stream.M3Detector.step_outputs` on the frame: the same stage-1 call, the tracker,
-  the memory-bank push, trajectory assembly, the crops, stage 2 and its NMS;
+* ``stage1``: the eval pipeline, collate and stage 1 with decoding and NMS on the frame alone, down to its output
+  threshold ``model.head.score_threshold`` (a single-frame detector's whole cost);
+* ``stage2``: :meth:`~m3det.engine.stream.M3Detector.step_outputs` on the frame: the pipeline, stage 1 decoded down
+  to the tracker's lower ``tracker_score_threshold`` (NMS over the extra low boxes is M3's cost, so it is counted
+  here and not in ``stage1``), the tracker, the memory-bank push, trajectory assembly, the crops, stage 2 and its NMS;
 * ``naive``: what the memory bank avoids: the same stage-1 modules run again, batched, on the ``n - 1`` previous
-  frames of the window every step (their pipeline samples are kept, so only stage 1 is repeated), plus the step.
+  frames of the window every step for their F_G and F_L (their pipeline samples are kept, so only the network is
+  repeated; their detections are the tracker's already, so nothing is decoded), plus the step.
 
 Weights come from a stage-2 checkpoint (``--checkpoint``), or are random: then ``--dets-per-frame K`` raises the
 anchor prior so that stage 1 hands K detections a frame to the tracker, a load like a trained model's. Frames come
@@ -153,7 +155,7 @@ def measure_speed(model, frames: Sequence[Frame], cfg: Config, device: torch.dev
         _sync(device)
         a = time.perf_counter()
         sample = pipeline(unlabelled)
-        model.stage1(collate([sample]).to(device), decode=True)
+        model.stage1(collate([sample]).to(device), decode=True, score_threshold=cfg.model.head.score_threshold)
         _sync(device)
         b = time.perf_counter()
         model.step_outputs(frame)
@@ -161,7 +163,7 @@ def measure_speed(model, frames: Sequence[Frame], cfg: Config, device: torch.dev
         c = time.perf_counter()
         past = history[-(n - 1):] if n > 1 else []
         if past:
-            model.stage1(collate(past).to(device), decode=True)
+            model.stage1(collate(past).to(device), decode=False)
         _sync(device)
         d = time.perf_counter()
         history.append(sample)

@@ -106,7 +106,37 @@ def _inside(points: Tensor, poly: Tensor, edges: Tensor, tol: Tensor) -> Tensor:
     return (signed_dist >= -tol[:, None, None]).all(-1)
 
 
+SEPARATION_TOLS = 4.0
+"""A pair counts as disjoint when an axis separates it by more than this many of its tolerances: a corner or an
+edge crossing then lies outside the other rectangle by more than ``sqrt(2)`` tolerances, so the polygon kernel
+would find no vertex and return exactly 0 too."""
+
+
+def _separated(ca: Tensor, cb: Tensor, margin: Tensor) -> Tensor:
+    """``[P]`` whether one of the four edge normals of the rectangles ``ca``, ``cb`` ``[P, 4, 2]`` leaves a gap wider
+    than ``margin`` ``[P]`` between their projections (separating-axis test, exact for rectangles)."""
+    axes = torch.cat([ca[:, 1:3] - ca[:, 0:2], cb[:, 1:3] - cb[:, 0:2]], 1)  # the two edge directions of each
+    axes = axes / axes.norm(dim=-1, keepdim=True).clamp(min=torch.finfo(ca.dtype).tiny)
+    proj_a = (ca[:, None] * axes[:, :, None]).sum(-1)  # [P, 4 axes, 4 corners]
+    proj_b = (cb[:, None] * axes[:, :, None]).sum(-1)
+    gap = torch.maximum(proj_b.amin(-1) - proj_a.amax(-1), proj_a.amin(-1) - proj_b.amax(-1))
+    return (gap > margin[:, None]).any(-1)
+
+
 def _pair_intersection(ca: Tensor, cb: Tensor) -> Tensor:
+    """``[P]`` area of the intersection of CCW rectangles ``ca``, ``cb`` ``[P, 4, 2]``: 0 for pairs a separating axis
+    proves disjoint, the polygon kernel for the others (NMS inputs are mostly near but disjoint boxes)."""
+    sep = _separated(ca.detach(), cb.detach(), SEPARATION_TOLS * _pair_tolerance(ca, cb))
+    if not bool(sep.any()):
+        return _polygon_intersection(ca, cb)
+    keep = torch.nonzero(~sep).squeeze(1)
+    out = ca.new_zeros(len(ca))
+    if len(keep):
+        out = out.index_put((keep,), _polygon_intersection(ca[keep], cb[keep]))
+    return out
+
+
+def _polygon_intersection(ca: Tensor, cb: Tensor) -> Tensor:
     """``[P]`` area of the intersection of CCW convex quadrilaterals ``ca``, ``cb`` ``[P, 4, 2]``."""
     tol = _pair_tolerance(ca, cb)
     ea = torch.roll(ca, -1, dims=1) - ca
@@ -359,6 +389,57 @@ def nearest_bev_iou(a: Tensor, b: Tensor) -> Tensor:
     return _safe_ratio(inter, area_a[:, None] + area_b[None] - inter)
 
 
+NMS_BOUND_MARGIN = 1e-3
+"""NMS takes a pair as overlapping without the polygon kernel only when a lower bound of its IoU exceeds the
+threshold by this much (far more than the kernel's float32 error on boxes of pedestrian size and up)."""
+
+
+def _inscribed_lens_area(d: Tensor, r1: Tensor, r2: Tensor) -> Tensor:
+    """Area of the intersection of two discs of radii ``r1``, ``r2`` whose centres are ``d`` apart (elementwise)."""
+    small, large = torch.minimum(r1, r2), torch.maximum(r1, r2)
+    safe_d = d.clamp(min=torch.finfo(d.dtype).tiny)
+    c1 = ((d**2 + r1**2 - r2**2) / (2 * safe_d * r1.clamp(min=torch.finfo(d.dtype).tiny))).clamp(-1, 1)
+    c2 = ((d**2 + r2**2 - r1**2) / (2 * safe_d * r2.clamp(min=torch.finfo(d.dtype).tiny))).clamp(-1, 1)
+    kite = ((-d + r1 + r2) * (d + r1 - r2) * (d - r1 + r2) * (d + r1 + r2)).clamp(min=0).sqrt()
+    partial = r1**2 * torch.acos(c1) + r2**2 * torch.acos(c2) - 0.5 * kite
+    full = math.pi * small**2
+    return torch.where(d <= large - small, full, torch.where(d >= r1 + r2, torch.zeros_like(d), partial))
+
+
+def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
+    """``[N, N]`` bool, entry (i, j) for i < j: ``bev_iou(top[i], top[j]) > iou_threshold``; False elsewhere.
+
+    Greedy NMS over boxes in score order reads only these entries. A pair is decided without the polygon kernel
+    when it cannot overlap (circumscribed circles apart, or a separating axis) or when the discs inscribed in the
+    two boxes already overlap by more than ``iou_threshold + NMS_BOUND_MARGIN`` of their summed areas (IoU is at
+    least that); the rest get :func:`bev_iou`'s own per-pair arithmetic, so the result is the same.
+    """
+    n = len(top)
+    x, y, l, w, _ = _bev_params(top, "rotated_nms")
+    over = torch.zeros(n, n, dtype=torch.bool, device=top.device)
+    if n < 2:
+        return over
+    ia, ib = torch.triu_indices(n, n, offset=1, device=top.device)
+    if iou_threshold < 0:  # every IoU is >= 0
+        over[ia, ib] = True
+        return over
+    reach = 0.5 * torch.sqrt(l**2 + w**2)
+    near = (x[ia] - x[ib]) ** 2 + (y[ia] - y[ib]) ** 2 <= (reach[ia] + reach[ib]) ** 2
+    ia, ib = ia[near], ib[near]
+    b = top.detach().to(torch.float64)
+    xd, yd, ld, wd, _ = _bev_params(b, "rotated_nms")
+    lens = _inscribed_lens_area(torch.hypot(xd[ia] - xd[ib], yd[ia] - yd[ib]), 0.5 * torch.minimum(ld, wd)[ia],
+                                0.5 * torch.minimum(ld, wd)[ib])
+    sure = lens > (iou_threshold + NMS_BOUND_MARGIN) * (ld * wd)[ia] + (iou_threshold + NMS_BOUND_MARGIN) * (ld * wd)[ib]
+    over[ia[sure], ib[sure]] = True
+    ja, jb = ia[~sure], ib[~sure]
+    if len(ja):
+        inter = _over_pairs(_pair_intersection, top, top, ja, jb, "rotated_nms")
+        union = (l * w)[ja] + (l * w)[jb] - inter
+        over[ja, jb] = _safe_ratio(inter, union).clamp(0, 1) > iou_threshold
+    return over
+
+
 def _greedy_nms(boxes: Tensor, scores: Tensor, labels: Tensor | None, iou_threshold: float,
                 pre_max: int | None, post_max: int | None) -> Tensor:
     name = "rotated_nms" if labels is None else "batched_rotated_nms"
@@ -371,7 +452,7 @@ def _greedy_nms(boxes: Tensor, scores: Tensor, labels: Tensor | None, iou_thresh
     if pre_max is not None:
         order = order[:pre_max]
     top = boxes[order]
-    over = bev_iou(top, top) > iou_threshold
+    over = _later_overlaps(top, iou_threshold)
     if labels is not None:
         top_labels = labels[order]
         over &= top_labels[:, None] == top_labels[None]

@@ -131,28 +131,38 @@ class AnchorHead(nn.Module):
                                num_positives=positives.sum().float() / B)
 
     # ---------------------------------------------------------------------------------------- decode
+    def _decode_boxes(self, box_deltas: torch.Tensor, dir_logits: torch.Tensor, anchors: torch.Tensor
+                      ) -> torch.Tensor:
+        """``[..., 7]`` float32 deltas, ``[..., n_dir]`` direction logits and anchors -> boxes, yaw in [-pi, pi)."""
+        boxes = ResidualCoder.decode(box_deltas, anchors)
+        period = 2 * math.pi / self.cfg.num_dir_bins
+        dir_bin = dir_logits.argmax(dim=-1).to(boxes.dtype)
+        rot = limit_period(boxes[..., 6] - self.cfg.dir_offset, self.cfg.dir_limit_offset, period)
+        return torch.cat([boxes[..., :6], wrap_angle(rot + self.cfg.dir_offset + period * dir_bin)[..., None]], -1)
+
     def decode(self, pred: HeadPredictions) -> tuple[torch.Tensor, torch.Tensor]:
         """(``[B, N, 7]`` boxes with yaw wrapped to [-pi, pi), ``[B, N, n_classes]`` class probabilities)."""
         pred = _float32(pred)
         anchors = self.flat_anchors()
-        boxes = ResidualCoder.decode(pred.box_deltas, anchors.expand_as(pred.box_deltas))
-        period = 2 * math.pi / self.cfg.num_dir_bins
-        dir_bin = pred.dir_logits.argmax(dim=-1).to(boxes.dtype)
-        rot = limit_period(boxes[..., 6] - self.cfg.dir_offset, self.cfg.dir_limit_offset, period)
-        boxes = torch.cat([boxes[..., :6], wrap_angle(rot + self.cfg.dir_offset + period * dir_bin)[..., None]], -1)
+        boxes = self._decode_boxes(pred.box_deltas, pred.dir_logits, anchors.expand_as(pred.box_deltas))
         return boxes, torch.sigmoid(pred.cls_logits)
 
     @torch.no_grad()
     def detect(self, pred: HeadPredictions, score_threshold: float | None = None) -> Detections:
-        """Class-agnostic post-processing; the default threshold is the permissive tracker one."""
+        """Class-agnostic post-processing; the default threshold is the permissive tracker one.
+
+        Only the anchors scoring at least the threshold are decoded (the same boxes as :meth:`decode`'s there).
+        """
         cfg = self.cfg
         thr = cfg.tracker_score_threshold if score_threshold is None else score_threshold
-        boxes, probs = self.decode(pred)
-        scores, labels = probs.max(dim=-1)
+        pred = _float32(pred)
+        anchors = self.flat_anchors()
+        scores, labels = torch.sigmoid(pred.cls_logits).max(dim=-1)
         parts = []
-        for b in range(boxes.shape[0]):
-            keep = scores[b] >= thr
-            bx, sc, lb = boxes[b][keep], scores[b][keep], labels[b][keep]
+        for b in range(scores.shape[0]):
+            keep = torch.nonzero(scores[b] >= thr).squeeze(1)
+            bx = self._decode_boxes(pred.box_deltas[b, keep], pred.dir_logits[b, keep], anchors[keep])
+            sc, lb = scores[b, keep], labels[b, keep]
             idx = rotated_nms(bx, sc, cfg.nms_threshold, cfg.nms_pre_max, cfg.nms_post_max)
             bx, sc, lb = bx[idx], sc[idx], lb[idx]
             parts.append(Detections(boxes=bx, scores=sc, labels=lb,

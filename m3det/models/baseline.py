@@ -69,8 +69,9 @@ class _StageOne(nn.Module):
         self.spec = BaselineSpec(local_channels, self.backbone.out_channels, self.local_grid, self.global_grid,
                                  self.head.num_classes)
 
-    def forward(self, batch: Batch, decode: bool = True) -> BaselineOutput:
-        """Run stage 1 on a batch; ``decode=False`` skips post-processing (training steps)."""
+    def forward(self, batch: Batch, decode: bool = True, score_threshold: float | None = None) -> BaselineOutput:
+        """Run stage 1 on a batch; ``decode=False`` skips post-processing (training steps). Detections go down to
+        ``score_threshold``, by default ``model.head.tracker_score_threshold`` (the tracker reads them)."""
         if tuple(batch.point_features) != self.point_features:
             raise ValueError(f"batch point features {batch.point_features} differ from data.used_features "
                              f"{self.point_features}")
@@ -80,7 +81,7 @@ class _StageOne(nn.Module):
         losses = None
         if batch.has_targets:
             losses = self.head.loss(pred, batch.gt_boxes, batch.gt_labels, batch.gt_valid)
-        detections = self.head.detect(pred) if decode else None
+        detections = self.head.detect(pred, score_threshold) if decode else None
         return BaselineOutput(local_bev=local_bev, global_bev=global_bev, detections=detections, losses=losses)
 
 

@@ -139,3 +139,28 @@ def test_stage1_stays_frozen_in_train_mode(model_cfg_ds):
         assert all(p.requires_grad for p in model.stage2.parameters())
     finally:
         model.eval()
+
+
+def test_bench_speed_decodes_stage1_alone_at_its_output_threshold(model_cfg_ds):
+    """``bench speed``'s stage-1-alone time decodes down to ``score_threshold`` (a single-frame detector's output),
+    the streaming step down to the tracker's lower threshold, and the naive re-run decodes nothing (the history's
+    detections are the tracker's already): each path pays only for what it needs."""
+    from m3det.engine.bench_speed import measure_speed
+
+    model, cfg, ds = model_cfg_ds
+    frames = [ds.read(f) for f in ds.clips()[0].frame_ids[:4]]
+    head = model.stage1.head
+    thresholds: list = []
+    real = head.detect
+    head.detect = lambda pred, score_threshold=None: thresholds.append(score_threshold) or real(pred, score_threshold)
+    calls, handle = count_stage1_calls(model)
+    try:
+        res = measure_speed(model, frames, cfg, torch.device("cpu"), warmup=1, progress=False)
+    finally:
+        del head.detect
+        handle.remove()
+    assert thresholds == [cfg.model.head.score_threshold, None] * len(frames)
+    n = cfg.model.stage2.num_frames
+    naive = sum(min(i, n - 1) for i in range(len(frames)))  # history frames re-run by the naive path
+    assert len(calls) == 2 * len(frames) + naive
+    assert res.frames == len(frames) - 1 and res.overhead_ratio == pytest.approx(res.stage2_ms / res.stage1_ms, rel=1e-2)

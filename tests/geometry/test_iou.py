@@ -489,3 +489,53 @@ def test_dtype_and_device_are_preserved(device, dtype):
     assert keep.dtype == torch.long and keep.device == a.device
     keep_b = batched_rotated_nms(a, scores, torch.tensor([0, 0, 1], device=device), 0.1)
     assert keep_b.dtype == torch.long and keep_b.device == a.device
+
+
+def _clustered_boxes(n_clusters: int, per_cluster: int, dtype: torch.dtype, seed: int) -> torch.Tensor:
+    """Anchor-like boxes: tight clusters of jittered car, pedestrian and cyclist boxes (NMS's usual input)."""
+    g = torch.Generator().manual_seed(seed)
+    centres = (torch.rand(n_clusters, 2, generator=g, dtype=torch.float64) * 40).repeat_interleave(per_cluster, 0)
+    n = len(centres)
+    xy = centres + torch.randn(n, 2, generator=g, dtype=torch.float64) * 0.4
+    sizes = torch.tensor([[3.9, 1.6], [0.8, 0.6], [1.8, 0.6]], dtype=torch.float64)
+    lw = sizes[torch.randint(0, 3, (n,), generator=g)] * (1 + 0.1 * torch.randn(n, 2, generator=g, dtype=torch.float64))
+    yaw = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 2 * math.pi
+    zero = torch.zeros(n, dtype=torch.float64)
+    return torch.stack([xy[:, 0], xy[:, 1], zero, lw[:, 0], lw[:, 1], zero + 1.5, yaw], 1).to(dtype)
+
+
+def test_inscribed_lens_area_hand_cases():
+    lens = iou_module._inscribed_lens_area
+    d = torch.tensor([0.0, 0.5, 1.0, 2.0, 3.0], dtype=torch.float64)
+    one = torch.ones_like(d)
+    # equal unit discs: 2 acos(d/2) - (d/2) sqrt(4 - d^2); nested (d <= r1 - r2): the small disc; apart: 0
+    expected = [math.pi, 2 * math.acos(0.25) - 0.25 * math.sqrt(3.75), 2 * math.pi / 3 - math.sqrt(3) / 2, 0.0, 0.0]
+    np.testing.assert_allclose(lens(d, one, one).numpy(), expected, atol=1e-12)
+    np.testing.assert_allclose(lens(torch.tensor([0.5]), torch.tensor([2.0]), torch.tensor([1.0])).numpy(), [math.pi])
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("thr", [-0.1, 0.0, 0.01, 0.1, 0.5, 0.7])
+def test_nms_overlaps_equal_the_iou_matrix(dtype, thr):
+    """The shortcuts of NMS's overlap test (separating axes, the inscribed-disc bound) change no entry that the
+    greedy pass reads: the strict upper triangle of bev_iou(top, top) > thr."""
+    for seed in range(3):
+        top = _clustered_boxes(40, 8, dtype, seed)
+        expected = torch.triu(bev_iou(top, top) > thr, diagonal=1)
+        assert torch.equal(iou_module._later_overlaps(top, thr), expected)
+
+
+def test_nms_disc_bound_and_separating_axis_both_decide_pairs(monkeypatch):
+    """The clustered inputs above do reach both shortcuts (else the equality test would prove nothing)."""
+    top = _clustered_boxes(40, 8, torch.float64, 0)
+    polygon_pairs = []
+    real = iou_module._polygon_intersection
+    monkeypatch.setattr(iou_module, "_polygon_intersection", lambda ca, cb: polygon_pairs.append(len(ca)) or real(ca, cb))
+    iou_module._later_overlaps(top, 0.01)
+    by_polygon = sum(polygon_pairs)
+    monkeypatch.undo()
+    x, y = top[:, 0], top[:, 1]
+    reach = 0.5 * torch.hypot(top[:, 3], top[:, 4])
+    near = torch.triu((x[:, None] - x) ** 2 + (y[:, None] - y) ** 2 <= (reach[:, None] + reach) ** 2, diagonal=1)
+    overlapping = torch.triu(iou_module.bev_intersection_area(top, top) > 0, diagonal=1)
+    assert by_polygon < overlapping.sum() < near.sum()

@@ -139,23 +139,28 @@ class TemporalFusion(nn.Module):
         if self.training:
             canvases = reproject(temporal, traj, self.grid, current.shape[0], self.footprint)
             x = torch.cat([*canvases, current], dim=1)
-            out = self.conv(x)
+            out = self.norm(self.conv(x))
         else:
-            out = self._conv_sparse(current, temporal, traj)
-        out = self.norm(out)
+            out = self._conv_bn_sparse(current, temporal, traj)
         return torch.relu(current + out if self.residual else out)
 
-    def _conv_sparse(self, current: torch.Tensor, temporal: list[torch.Tensor], traj: TrajectoryBatch
-                     ) -> torch.Tensor:
-        """``self.conv`` of the concatenated canvases and F_G,t without building the canvases (inference).
+    def _conv_bn_sparse(self, current: torch.Tensor, temporal: list[torch.Tensor], traj: TrajectoryBatch
+                        ) -> torch.Tensor:
+        """``self.norm(self.conv(...))`` of the concatenated canvases and F_G,t without building the canvases
+        (inference: BN is then affine and folds into the convolution's weights and a bias).
 
         The convolution is linear in its input channels: the current map's share is a dense convolution with
-        the current channels' weights, the canvases' share is non-zero only within the kernel's reach of the
-        few written cells (:func:`sparse_conv`). Equal to the dense path up to float rounding.
+        the current channels' weights, the canvases' share is non-zero only within
+        the kernel's reach of the few written cells (:func:`sparse_conv`). Equal to the dense path up to float
+        rounding.
         """
         c_t = sum(self.temporal_channels)
-        weight = self.conv.weight
-        out = F.conv2d(current, weight[:, c_t:], padding=FUSION_KERNEL // 2)
+        bn = self.norm
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        weight = self.conv.weight * scale[:, None, None, None]
+        bias = bn.bias - bn.running_mean * scale
+        out = F.conv2d(current, weight[:, c_t:].to(current.dtype), bias.to(current.dtype),
+                       padding=FUSION_KERNEL // 2).contiguous()
         cell, track = reprojection_cells(traj, self.grid, current.shape[0], self.footprint)
         if len(cell) == 0 or c_t == 0:
             return out
