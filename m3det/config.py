@@ -274,6 +274,10 @@ class Stage2Config(_Strict):
     """Make the fusion residual on F_G,t with BN's scale starting at zero, so stage 2 (its head initialised from
     stage 1's) starts exactly at stage 1's detections, in training as in evaluation; false: the paper's plain
     CBR block from a random start."""
+    train_current_dropout: float = Field(0.0, ge=0, le=1)
+    """Training only: the probability that a trajectory's current frame is hidden from stage 2 (F_G,t zeroed on
+    its current box's cells, its current crops zero), so that stage 2 learns to carry an object through a frame in
+    which stage 1 saw nothing (:func:`m3det.engine.stage2_data.hide_current_frame`). 0: off."""
     control_shuffle_history: bool = False
     """Control (not the method): in training and streaming, each trajectory reads another track's history steps
     (a random cycle over the frame's trajectories) while keeping its own current step, so a gain that survives

@@ -32,13 +32,8 @@ FIRST_CHECKPOINT = 1000
 """The early checkpoint of the soak (frames): memory after it should not grow any more."""
 KIB = 1024
 PROC_STATUS = Path("/proc/self/status")
-UNTRAINED_PRIOR = 0.2
-"""``model.head.init_prior`` of the untrained stage 1 (see the module docstring)."""
-UNTRAINED_NMS_CANDIDATES = 48
-"""``model.head.nms_pre_max`` of the untrained stage 1: every anchor passes the score threshold, so NMS would
-otherwise compare thousands of boxes a frame."""
 UNTRAINED_DETECTIONS = 12
-"""``model.head.nms_post_max`` of the untrained stage 1: detections a frame (a trained model's order of size)."""
+"""Detections a frame of the untrained stage 1 (a trained model's order of size; :func:`random_load_overrides`)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -139,9 +134,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("soak: --frames and --clips must be >= 1 and --clip-frames >= 2")
     overrides = list(args.overrides or [])
     if args.checkpoint is None and not any(s.startswith("model.head.init_prior=") for s in overrides):
-        overrides[:0] = [f"model.head.init_prior={UNTRAINED_PRIOR}", f"model.head.nms_post_max={UNTRAINED_DETECTIONS}",
-                         f"model.head.nms_pre_max={UNTRAINED_NMS_CANDIDATES}",
-                         "tracking.birth_score_threshold=0"]  # the ~0.2 detections start tracks too
+        from m3det.engine.bench_speed import random_load_overrides
+
+        overrides[:0] = random_load_overrides(UNTRAINED_DETECTIONS)  # the same load as bench speed's random weights
     cfg = config_mod.load(args.config or "tiny", overrides)
     if cfg.training.num_threads:
         torch.set_num_threads(cfg.training.num_threads)

@@ -36,7 +36,7 @@ from m3det.structures import Batch, HistoryRadar, TrajectoryBatch, TrajectoryCro
 from m3det.tracking.assemble import assemble_trajectories, cat_trajectories
 from m3det.tracking.records import RecordHistory
 
-__all__ = ["CellTable", "crops_from_cache", "history_cycle", "shuffle_history", "shuffle_generator", "Stage2Sample",
+__all__ = ["CellTable", "crops_from_cache", "history_cycle", "shuffle_history", "hide_current_frame", "shuffle_generator", "Stage2Sample",
            "Stage2Batch", "Stage2Dataset", "collate_stage2"]
 
 _HISTORY_FIELDS = ("history_slot", "ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset")
@@ -145,6 +145,43 @@ def shuffle_history(traj: TrajectoryBatch, crops: TrajectoryCrops, generator: to
     crops = TrajectoryCrops(ref_global=mix(crops.ref_global), cand_global=mix(crops.cand_global),
                             ref_window=mix(crops.ref_window))
     return traj, crops
+
+
+def hide_current_frame(current: torch.Tensor, traj: TrajectoryBatch, crops: TrajectoryCrops, grid,
+                       probability: float, generator: torch.Generator | None = None
+                       ) -> tuple[torch.Tensor, TrajectoryCrops, torch.Tensor]:
+    """``model.stage2.train_current_dropout`` (training only): each trajectory whose current step is valid is, with
+    ``probability``, made to look like a frame in which stage 1 saw nothing of it: F_G,t ``[B, C, H, W]`` is zeroed
+    on the cells of its current box (the footprint the fusion writes) and its current step's crops read zeros.
+
+    On the frames stage 1 was trained on it misses objects far less often than on new ones (docs/BENCHMARKS.md),
+    so without this stage 2 rarely sees a track whose history has to carry the current frame.
+
+    Returns:
+        the new F_G,t (a copy), the new crops, and ``[R]`` bool: the hidden trajectories.
+    """
+    from m3det.models.m3.fusion import footprint_cells
+
+    R = traj.num_trajectories
+    hidden = torch.rand(R, generator=generator, device=current.device if generator is None else "cpu")
+    hidden = (hidden.to(current.device) < probability) & traj.ref_valid[:, -1]
+    if not bool(hidden.any()):
+        return current, crops, hidden
+    idx = torch.nonzero(hidden).squeeze(1)
+    track, row, col = footprint_cells(traj.current_box[idx], traj.current_index[idx], grid, True)
+    current = current.clone()
+    current[traj.batch_index[idx][track], :, row, col] = 0
+
+    def blank(x: torch.Tensor | None) -> torch.Tensor | None:
+        if x is None:
+            return None
+        out = x.clone()
+        out[idx, -1] = 0
+        return out
+
+    crops = TrajectoryCrops(ref_global=blank(crops.ref_global), cand_global=blank(crops.cand_global),
+                            ref_window=blank(crops.ref_window))
+    return current, crops, hidden
 
 
 def shuffle_generator(*keys: int | str) -> torch.Generator:

@@ -181,7 +181,13 @@ class M3Detector(nn.Module):
         if current is None:
             with torch.no_grad():
                 current = self.stage1(without_targets(batch.frames), decode=False).global_bev
-        return self.stage2(current, batch.traj, batch.crops, batch.radar)
+        crops = batch.crops
+        dropout = self.cfg.model.stage2.train_current_dropout
+        if self.training and dropout > 0:
+            from m3det.engine.stage2_data import hide_current_frame
+
+            current, crops, _ = hide_current_frame(current, batch.traj, crops, self.stage2.fusion.grid, dropout)
+        return self.stage2(current, batch.traj, crops, batch.radar)
 
     # ----------------------------------------------------------------------------------------- streaming
     def reset(self) -> None:
