@@ -274,6 +274,9 @@ class Stage2Config(_Strict):
     """Make the fusion residual on F_G,t with BN's scale starting at zero, so stage 2 (its head initialised from
     stage 1's) starts exactly at stage 1's detections, in training as in evaluation; false: the paper's plain
     CBR block from a random start."""
+    train_head: bool = True
+    """Train stage 2's anchor head (initialised from stage 1's); false keeps stage 1's head frozen, so stage 2 can
+    change the detections only through the fused map (a retrained head alone can lift a weak stage 1: control (b))."""
     train_current_dropout: float = Field(0.0, ge=0, le=1)
     """Training only: the probability that a trajectory's current frame is hidden from stage 2 (F_G,t zeroed on
     its current box's cells, its current crops zero), so that stage 2 learns to carry an object through a frame in
@@ -457,6 +460,10 @@ class EvaluationConfig(_Strict):
     protocol: Literal["vod", "tj4d"] = "vod"
     distance_bins: list[float] = Field(default_factory=lambda: [0.0, 25.0, 50.0, 70.0])
     tj4d_max_range: float = Field(70.0, gt=0)
+    misses_match_distance: float = Field(1.0, gt=0)
+    """``m3det bench misses``: a detection finds an object when their BEV centres are at most this apart (m)."""
+    misses_max_range: float = Field(50.0, gt=0)
+    """``m3det bench misses``: objects farther than this from the camera are not counted (m; VoD annotates 50 m)."""
     tracking_match: Literal["center_distance", "bev_iou"] = "center_distance"
     """How tracking metrics pair GT and tracks: 3D centre distance (nuScenes style) or BEV IoU."""
     tracking_max_distance: float = Field(2.0, gt=0)

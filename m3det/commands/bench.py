@@ -11,7 +11,7 @@ import importlib
 
 from m3det.cli import add_config_arguments
 
-HELP = "run a benchmark (eval, params, speed, cache, accuracy, tracker, soak) and print its figures"
+HELP = "run a benchmark (eval, params, speed, cache, accuracy, tracker, soak, misses) and print its figures"
 
 # name -> module path of the benchmark implementation.
 BENCHES: dict[str, str] = {
@@ -22,6 +22,7 @@ BENCHES: dict[str, str] = {
     "speed": "m3det.engine.bench_speed",
     "accuracy": "m3det.engine.bench_accuracy",
     "soak": "m3det.engine.bench_soak",
+    "misses": "m3det.evaluation.misses",
 }
 
 

@@ -153,6 +153,7 @@ class M3Detector(nn.Module):
         self.stage2 = SecondStage.from_stage1(cfg, self.stage1)
         self.stage1.requires_grad_(False)
         self.stage1.eval()
+        self.stage2.head.requires_grad_(cfg.model.stage2.train_head)
         self._stream: _Stream | None = None
 
     def load_stage1(self, state: dict, source: str = "stage-1 checkpoint") -> None:

@@ -11,7 +11,11 @@ Two batched polygon kernels carry everything:
 * area of the convex hull of the 8 corners of a pair (for GIoU): Andrew's monotone chain whose stacks are
   tensors of indices, so all pairs advance together through the fixed 8 points.
 
-Both run in a per-pair frame centred on the first box. The intersection accepts points within a tolerance scaled
+Pairs whose circumscribed circles are apart, or that a separating axis proves disjoint, skip the intersection
+kernel (their area is exactly 0 either way). Rotated NMS needs only whether IoU exceeds its threshold for pairs in
+score order; pairs whose inscribed discs already overlap by more than that skip the kernel too.
+
+Both kernels run in a per-pair frame centred on the first box. The intersection accepts points within a tolerance scaled
 to the coordinates and drops ill-conditioned edge crossings unless they lie on both boxes; the hull uses exact
 orientation signs. Identical, touching, nested and (near-)parallel boxes give finite results; against an exact rational reference
 the areas were within 1e-11 m² in float64, and in float32 within 1e-4 m² for car-sized boxes (up to 2e-3 m² for

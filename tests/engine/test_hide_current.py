@@ -87,3 +87,18 @@ def test_only_training_hides(monkeypatch):
     assert cur_eval is batch.current_global and crops_eval is crops
     assert torch.nonzero((cur_train == 0).all(1)).tolist() == [[0, 5, 5]]
     assert (crops_train.ref_global[0, -1] == 0).all() and (crops_train.ref_global[0, :-1] == 1).all()
+
+
+def test_train_head_false_leaves_the_head_out_of_the_optimizer():
+    from m3det import config
+    from m3det.engine.optim import build_optimizer
+    from m3det.engine.stream import M3Detector
+
+    for train_head in (True, False):
+        cfg = config.load("tiny", [f"model.stage2.train_head={str(train_head).lower()}"])
+        model = M3Detector(cfg)
+        optimised = {id(p) for group in build_optimizer(model, cfg.training).param_groups for p in group["params"]}
+        head = {id(p) for p in model.stage2.head.parameters()}
+        fusion = {id(p) for p in model.stage2.fusion.parameters()}
+        assert fusion <= optimised and not {id(p) for p in model.stage1.parameters()} & optimised
+        assert (head <= optimised) if train_head else not head & optimised

@@ -1,0 +1,87 @@
+"""``m3det bench misses``: found / missed / recoverable object-frames on hand-made clips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from m3det.cli import main
+from m3det.data.labels import KittiLabels
+from m3det.evaluation.misses import count_misses, found, object_frames
+
+
+def labels(rows, scores=None) -> KittiLabels:
+    """rows: (name, track id, x, z) in the camera frame."""
+    n = len(rows)
+    return KittiLabels(names=np.array([r[0] for r in rows], dtype=object),
+                       field2=np.array([r[1] for r in rows], dtype=np.float64), occluded=np.zeros(n, dtype=np.int64),
+                       alpha=np.zeros(n), boxes_2d=np.zeros((n, 4)), dims_hwl=np.ones((n, 3)),
+                       loc=np.array([[r[2], 1.0, r[3]] for r in rows]).reshape(n, 3), rotation_y=np.zeros(n),
+                       score=None if scores is None else np.asarray(scores, dtype=np.float64),
+                       lines=np.arange(1, n + 1))
+
+
+# one clip of 5 frames: car 7 at (0, 10), pedestrian 8 at (3, 20), a car at 60 m (out of range) in frame 0
+GT = {f"{i:05d}": labels([("Car", 7, 0.0, 10.0), ("Pedestrian", 8, 3.0, 20.0)] + ([("Car", 9, 0.0, 60.0)] if i == 0 else []))
+      for i in range(5)}
+CLIPS = [("c", [f"{i:05d}" for i in range(5)])]
+# base: car found in frames 0, 1 and 4 (0.5 m off), missed in 2 and 3; the pedestrian only ever as a "Car"
+BASE = {"00000": labels([("Car", 0, 0.5, 10.0), ("Car", 0, 3.0, 20.0)], [0.9, 0.9]),
+        "00001": labels([("Car", 0, 0.0, 10.5)], [0.5]),
+        "00002": labels([("Car", 0, 0.0, 10.0)], [0.05]),  # below the score: a miss
+        "00003": labels([("Car", 0, 0.0, 12.0)], [0.9]),  # 2 m off: a miss
+        "00004": labels([("Car", 0, 0.0, 10.0)], [0.9])}
+OTHER = {"00002": labels([("Car", 0, 0.0, 10.0)], [0.2]), "00004": labels([], [])}
+
+
+def test_found_applies_class_score_and_distance():
+    objs = object_frames(CLIPS, GT, ["Car", "Pedestrian"], max_range=50.0)
+    assert [(o.frame_id, o.track_id) for o in objs][:2] == [("00000", 7), ("00000", 8)] and len(objs) == 10
+    flags = found(objs, BASE, score=0.1, distance=1.0)
+    car = [f for o, f in zip(objs, flags) if o.track_id == 7]
+    assert car == [True, True, False, False, True]
+    assert not any(f for o, f in zip(objs, flags) if o.track_id == 8)  # wrong class
+
+
+@pytest.mark.parametrize("window, recoverable", [(1, 1), (2, 2), (4, 2)])
+def test_recoverable_needs_a_find_within_the_window(window, recoverable):
+    objs = object_frames(CLIPS, GT, ["Car", "Pedestrian"], 50.0)
+    base = found(objs, BASE, 0.1, 1.0)
+    c = count_misses(objs, base, {"other": found(objs, OTHER, 0.1, 1.0)}, window, [0.0, 15.0, 50.0])
+    assert c.objects == {"Car": 5, "Pedestrian": 5, "all": 10, "0-15 m": 5, "15-50 m": 5}
+    assert c.missed["Car"] == 2 and c.missed["Pedestrian"] == 5 and c.missed["all"] == 7
+    assert c.recoverable["Car"] == recoverable and c.recoverable["Pedestrian"] == 0  # never found: nothing to recover
+    # the other set finds the car in frame 2 only (recoverable at every window), so it loses the base's finds in
+    # frames 0, 1 and 4
+    assert c.others["other"]["Car"] == [1, 0, 3]
+
+
+def test_frames_of_another_clip_do_not_count():
+    clips = [("a", ["00000", "00001"]), ("b", ["00002", "00003", "00004"])]
+    objs = object_frames(clips, GT, ["Car"], 50.0)
+    c = count_misses(objs, found(objs, BASE, 0.1, 1.0), {}, 4, [0.0, 50.0])
+    assert c.recoverable["Car"] == 0  # frame 2 starts clip b: frame 1's find is another stream's
+
+
+def test_labels_without_track_ids_are_refused(tmp_path, capsys):
+    code = main(["bench", "misses", "--data", str(tmp_path), "--det", str(tmp_path), "--config", "vod"])
+    assert code != 0
+    err = capsys.readouterr().err
+    assert "label_field2" in err and "track_id" in err and "Traceback" not in err
+
+
+def test_the_labels_as_detections_miss_nothing(tmp_path, capsys):
+    import json
+
+    from m3det.data.synthetic.config import SynthConfig
+    from m3det.data.synthetic.generate import generate
+
+    generate(SynthConfig(clips=2, frames=6, seed=0, image_width=320, image_height=200), tmp_path / "d", overwrite=True)
+    labels_dir = tmp_path / "d" / "radar" / "training" / "label_2"
+    out = tmp_path / "misses.json"
+    assert main(["bench", "misses", "--data", str(tmp_path / "d"), "--det", f"gt={labels_dir}",
+                 "--det", f"again={labels_dir}", "--score", "0", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["base"] == "gt" and res["objects"]["all"] > 0
+    assert res["missed"]["all"] == 0 and res["others"]["again"]["all"] == [0, 0, 0]
+    assert "| all |" in capsys.readouterr().out
