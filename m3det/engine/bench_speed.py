@@ -200,7 +200,7 @@ def format_speed_table(results: Sequence[SpeedResult]) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3det.cli import add_config_arguments
 
-    add_config_arguments(parser, default="synthetic")
+    add_config_arguments(parser)  # no default: a --checkpoint brings its own config, random weights use synthetic
     parser.add_argument("--preset", action="append", default=[], metavar="NAME",
                         help="measure these presets too (repeatable, e.g. --preset vod); random weights")
     parser.add_argument("--checkpoint", metavar="STAGE2", help="stage-2 checkpoint (default: random weights)")

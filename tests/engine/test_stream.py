@@ -164,3 +164,15 @@ def test_bench_speed_decodes_stage1_alone_at_its_output_threshold(model_cfg_ds):
     naive = sum(min(i, n - 1) for i in range(len(frames)))  # history frames re-run by the naive path
     assert len(calls) == 2 * len(frames) + naive
     assert res.frames == len(frames) - 1 and res.overhead_ratio == pytest.approx(res.stage2_ms / res.stage1_ms, rel=1e-2)
+
+
+def test_bench_speed_with_a_checkpoint_uses_its_embedded_config(world, tmp_path):
+    """Without --config, ``bench speed --checkpoint`` runs the checkpoint's own config (here the tiny preset with
+    the test overrides), not the synthetic preset: the tracker and sizes it was trained with."""
+    import json
+
+    out = tmp_path / "speed.json"
+    assert main(["bench", "speed", "--checkpoint", str(world.stage2), "--data", str(world.data), "--frames", "2",
+                 "--warmup", "1", "--no-progress", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["preset"] == "tiny" and res["weights"] == "checkpoint" and res["frames"] == 2
