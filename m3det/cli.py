@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from typing import Sequence
 
@@ -72,13 +73,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
     except M3DetError as exc:
         print(f"m3det {args.command}: error: {exc}", file=sys.stderr)
-        return exc.exit_code
+        code = exc.exit_code
     except KeyboardInterrupt:
         print(f"m3det {args.command}: interrupted", file=sys.stderr)
-        return 130
+        code = 130
+    return _end_rank(code)
+
+
+def _end_rank(code: int) -> int:
+    """``code``; a rank of a torchrun group (``WORLD_SIZE`` > 1) exits with it at once instead. The process group is
+    destroyed and every file written by then, but gloo's worker threads can still abort the interpreter's own
+    teardown ("terminate called without an active exception"), which turned finished runs into failed ones."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 if __name__ == "__main__":

@@ -50,3 +50,21 @@ def test_bad_override_is_one_line_exit_2():
 
 def test_no_command_prints_help_and_fails():
     assert cli.main([]) == 2
+
+
+@pytest.mark.parametrize("world_size, finalised", [("2", False), ("1", True)])
+def test_a_torchrun_rank_exits_at_once_with_its_code(tmp_path, world_size, finalised):
+    """Under torchrun (WORLD_SIZE > 1) ``main`` ends the process with its exit code before the interpreter's
+    teardown (where gloo's threads could abort a finished run); elsewhere it returns the code."""
+    import os
+    import subprocess
+    import sys
+
+    script = ("import atexit, sys; atexit.register(lambda: print('FINALISED'));"
+              "from m3det.cli import main;"
+              f"code = main(['bench', 'misses', '--config', 'vod', '--data', {str(tmp_path)!r}, '--det', {str(tmp_path)!r}]);"
+              "print('RETURNED', code); sys.exit(code)")
+    env = {**os.environ, "WORLD_SIZE": world_size}
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "label_field2" in done.stderr
+    assert ("FINALISED" in done.stdout) is finalised and ("RETURNED 2" in done.stdout) is finalised
