@@ -87,7 +87,7 @@ def _end_rank(code: int) -> int:
     """``code``; a rank of a torchrun group (``WORLD_SIZE`` > 1) exits with it at once instead. The process group is
     destroyed and every file written by then, but gloo's worker threads can still abort the interpreter's own
     teardown ("terminate called without an active exception"), which turned finished runs into failed ones."""
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+    if os.environ.get("WORLD_SIZE", "1").strip() not in ("", "0", "1"):
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)

@@ -36,8 +36,8 @@ from m3det.structures import Batch, HistoryRadar, TrajectoryBatch, TrajectoryCro
 from m3det.tracking.assemble import assemble_trajectories, cat_trajectories
 from m3det.tracking.records import RecordHistory
 
-__all__ = ["CellTable", "crops_from_cache", "history_cycle", "shuffle_history", "hide_current_frame", "shuffle_generator", "Stage2Sample",
-           "Stage2Batch", "Stage2Dataset", "collate_stage2"]
+__all__ = ["CellTable", "crops_from_cache", "history_cycle", "shuffle_history", "hide_current_frame",
+           "shuffle_generator", "Stage2Sample", "Stage2Batch", "Stage2Dataset", "collate_stage2"]
 
 _HISTORY_FIELDS = ("history_slot", "ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset")
 """The per-step ``[R, n, ...]`` fields of a trajectory that control (c) hands from one track to another."""

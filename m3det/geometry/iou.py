@@ -434,7 +434,7 @@ def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
     xd, yd, ld, wd, _ = _bev_params(b, "rotated_nms")
     lens = _inscribed_lens_area(torch.hypot(xd[ia] - xd[ib], yd[ia] - yd[ib]), 0.5 * torch.minimum(ld, wd)[ia],
                                 0.5 * torch.minimum(ld, wd)[ib])
-    sure = lens > (iou_threshold + NMS_BOUND_MARGIN) * (ld * wd)[ia] + (iou_threshold + NMS_BOUND_MARGIN) * (ld * wd)[ib]
+    sure = lens > (iou_threshold + NMS_BOUND_MARGIN) * ((ld * wd)[ia] + (ld * wd)[ib])  # IoU >= lens / (A_a + A_b)
     over[ia[sure], ib[sure]] = True
     ja, jb = ia[~sure], ib[~sure]
     if len(ja):
