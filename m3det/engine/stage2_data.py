@@ -32,6 +32,7 @@ from m3det.data.pipeline import Pipeline, Sample, collate, pad_targets
 from m3det.engine.cache import CachedFrame, Stage2Cache
 from m3det.engine.frames import LoadedBatch, LoadedItem
 from m3det.errors import DataError
+from m3det.models.m3.fusion import footprint_cells
 from m3det.structures import Batch, HistoryRadar, TrajectoryBatch, TrajectoryCrops
 from m3det.tracking.assemble import assemble_trajectories, cat_trajectories
 from m3det.tracking.records import RecordHistory
@@ -160,8 +161,6 @@ def hide_current_frame(current: torch.Tensor, traj: TrajectoryBatch, crops: Traj
     Returns:
         the new F_G,t (a copy), the new crops, and ``[R]`` bool: the hidden trajectories.
     """
-    from m3det.models.m3.fusion import footprint_cells
-
     R = traj.num_trajectories
     hidden = torch.rand(R, generator=generator, device=current.device if generator is None else "cpu")
     hidden = (hidden.to(current.device) < probability) & traj.ref_valid[:, -1]

@@ -79,6 +79,16 @@ def _corner_offsets(boxes: Tensor, name: str) -> tuple[Tensor, Tensor]:
     return torch.stack([x, y], -1), bev_corners(torch.stack([zero, zero, l, w, yaw], -1))
 
 
+def _circumradius(l: Tensor, w: Tensor) -> Tensor:
+    return 0.5 * torch.sqrt(l**2 + w**2)
+
+
+def _circles_meet(dx: Tensor, dy: Tensor, ra: Tensor, rb: Tensor) -> Tensor:
+    """Whether circumscribed circles of radii ``ra``, ``rb`` whose centres are (dx, dy) apart overlap (broadcast):
+    only such box pairs can intersect, so every overlap measure sends only them to the polygon kernels."""
+    return dx**2 + dy**2 <= (ra + rb) ** 2
+
+
 def _over_pairs(fn: Callable[[Tensor, Tensor], Tensor], a: Tensor, b: Tensor, ia: Tensor, ib: Tensor,
                 name: str) -> Tensor:
     """``[P]`` values of ``fn(corners_a, corners_b)`` for the pairs (a[ia], b[ib]), PAIRS_PER_CHUNK at a time.
@@ -260,10 +270,9 @@ def bev_intersection_area(a: Tensor, b: Tensor) -> Tensor:
     out = a.new_zeros(len(a), len(b))
     if out.numel() == 0:
         return out
-    radius_a = 0.5 * torch.sqrt(la**2 + wa**2)
-    radius_b = 0.5 * torch.sqrt(lb**2 + wb**2)
-    centre_dist2 = (xa[:, None] - xb[None]) ** 2 + (ya[:, None] - yb[None]) ** 2
-    ia, ib = torch.nonzero(centre_dist2 <= (radius_a[:, None] + radius_b[None]) ** 2, as_tuple=True)
+    meet = _circles_meet(xa[:, None] - xb[None], ya[:, None] - yb[None], _circumradius(la, wa)[:, None],
+                         _circumradius(lb, wb)[None])
+    ia, ib = torch.nonzero(meet, as_tuple=True)
     if len(ia):
         out[ia, ib] = _over_pairs(_pair_intersection, a, b, ia, ib, "bev_intersection_area")
     return out
@@ -354,11 +363,9 @@ def giou_3d_aligned(a: Tensor, b: Tensor) -> Tensor:
     if len(a) == 0:
         return a.new_zeros(0)
     idx = torch.arange(len(a), device=a.device)
-    # as bev_intersection_area: only pairs whose circumscribed circles overlap can intersect
     xa, ya, la, wa, _ = _bev_params(a, "giou_3d_aligned")
     xb, yb, lb, wb, _ = _bev_params(b, "giou_3d_aligned")
-    reach = 0.5 * torch.sqrt(la**2 + wa**2) + 0.5 * torch.sqrt(lb**2 + wb**2)
-    near = idx[(xa - xb) ** 2 + (ya - yb) ** 2 <= reach**2]
+    near = idx[_circles_meet(xa - xb, ya - yb, _circumradius(la, wa), _circumradius(lb, wb))]
     inter_bev = a.new_zeros(len(a))
     if len(near):
         inter_bev = inter_bev.index_put((near,), _over_pairs(_pair_intersection, a, b, near, near, "giou_3d_aligned"))
@@ -427,8 +434,8 @@ def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
     if iou_threshold < 0:  # every IoU is >= 0
         over[ia, ib] = True
         return over
-    reach = 0.5 * torch.sqrt(l**2 + w**2)
-    near = (x[ia] - x[ib]) ** 2 + (y[ia] - y[ib]) ** 2 <= (reach[ia] + reach[ib]) ** 2
+    reach = _circumradius(l, w)
+    near = _circles_meet(x[ia] - x[ib], y[ia] - y[ib], reach[ia], reach[ib])
     ia, ib = ia[near], ib[near]
     b = top.detach().to(torch.float64)
     xd, yd, ld, wd, _ = _bev_params(b, "rotated_nms")

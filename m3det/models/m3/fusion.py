@@ -150,9 +150,8 @@ class TemporalFusion(nn.Module):
         (inference: BN is then affine and folds into the convolution's weights and a bias).
 
         The convolution is linear in its input channels: the current map's share is a dense convolution with
-        the current channels' weights, the canvases' share is non-zero only within
-        the kernel's reach of the few written cells (:func:`sparse_conv`). Equal to the dense path up to float
-        rounding.
+        the current channels' weights, the canvases' share is non-zero only within the kernel's reach of the
+        few written cells (:func:`sparse_conv`). Equal to the dense path up to float rounding.
         """
         c_t = sum(self.temporal_channels)
         bn = self.norm
