@@ -70,6 +70,7 @@ model:
     mstr_heads: 4
     footprint_reprojection: true
     fusion_identity_init: true
+    fusion_scope: map                # map: CBR over all of F_G; tracks: only near the reprojected tracks
     radar_encoder:                   # F_r^g: velocity and RCS channels
       features: [x, y, z, rcs, v_r_compensated]
       pfn_channels: [32]

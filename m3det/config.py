@@ -274,6 +274,11 @@ class Stage2Config(_Strict):
     """Make the fusion residual on F_G,t with BN's scale starting at zero, so stage 2 (its head initialised from
     stage 1's) starts exactly at stage 1's detections, in training as in evaluation; false: the paper's plain
     CBR block from a random start."""
+    fusion_scope: Literal["map", "tracks"] = "map"
+    """Where the fusion block applies: ``map``, every F_G cell (the paper's CBR over the whole fused map);
+    ``tracks``, only the cells within the convolution's reach of a reprojected track, every other cell keeping
+    F_G,t as it is, so stage 2 changes only what trajectories touch (and streaming, with the head frozen, re-runs
+    the head only on those cells)."""
     train_head: bool = True
     """Train stage 2's anchor head (initialised from stage 1's); false keeps stage 1's head frozen, so stage 2 can
     change the detections only through the fused map (a retrained head alone can lift a weak stage 1: control (b))."""

@@ -303,12 +303,15 @@ class BaselineOutput:
             ``model.head.tracker_score_threshold`` (the tracker's input); ``.above(model.head.score_threshold)``
             gives the evaluation set. None when not decoded.
         losses: the head losses when the batch carries targets, else None.
+        predictions: the head's raw :class:`~m3det.models.anchor_head.HeadPredictions` on F_G (streaming hands
+            them to stage 2, which with a frozen head re-runs it only where it changes the map).
     """
 
     local_bev: torch.Tensor
     global_bev: torch.Tensor
     detections: Detections | None = None
     losses: DetectionLosses | None = None
+    predictions: object | None = None
 
 
 # --------------------------------------------------------------------------------------- stage-2 structures

@@ -237,8 +237,16 @@ class M3Detector(nn.Module):
 
             traj, crops = shuffle_history(traj, crops, shuffle_generator(self.cfg.training.seed, frame.frame_id))
         radar = st.bank.history_radar() if self.stage2.radar_encoder is not None else None
-        pred = self.stage2(output.global_bev, traj, crops, radar)
+        base = output.predictions if self.shares_head() else None
+        pred = self.stage2(output.global_bev, traj, crops, radar, base)
         return self.stage2.detect(pred), batch, output
+
+    def shares_head(self) -> bool:
+        """Whether stage 2's head holds stage 1's weights (``train_head: false``), so stage 1's raw predictions
+        are stage 2's wherever the fused map equals F_G,t. Compared, not assumed: a checkpoint may have been
+        trained with another setting."""
+        a, b = self.stage1.head.state_dict(), self.stage2.head.state_dict()
+        return all(torch.equal(a[k], b[k]) for k in a)
 
     def step(self, frame: Frame) -> Detections:
         """Detect one frame online from it and the memory bank: stage 2's decoded detections in the frame's radar

@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from m3det.config import HeadConfig
@@ -100,6 +101,20 @@ class AnchorHead(nn.Module):
                                flat(self.conv_dir(feature), self.cfg.num_dir_bins))
 
     # ------------------------------------------------------------------------------------------ loss
+    def at_cells(self, value: torch.Tensor, target: torch.Tensor, base: HeadPredictions) -> HeadPredictions:
+        """``base`` with the anchors of the flat cells ``target [Q]`` (``(b * H + row) * W + col``, distinct)
+        replaced by this head on the features ``value [Q, C]`` there: :meth:`forward` of a map that differs from
+        ``base``'s only at those cells (the convolutions are 1x1, so each cell's anchors read that cell alone)."""
+        A = self.anchors_per_location
+
+        def put(conv: nn.Conv2d, old: torch.Tensor) -> torch.Tensor:
+            B, N, k = old.shape
+            new = F.linear(value.to(old.dtype), conv.weight.flatten(1).to(old.dtype), conv.bias.to(old.dtype))
+            return old.reshape(B * (N // A), A, k).index_copy(0, target, new.view(-1, A, k)).view(B, N, k)
+
+        return HeadPredictions(put(self.conv_cls, base.cls_logits), put(self.conv_box, base.box_deltas),
+                               put(self.conv_dir, base.dir_logits))
+
     def loss(self, pred: HeadPredictions, gt_boxes: torch.Tensor, gt_labels: torch.Tensor,
              gt_valid: torch.Tensor) -> DetectionLosses:
         """Losses of a batch with ``[B, M, 7]`` boxes, ``[B, M]`` class ids and ``[B, M]`` validity."""

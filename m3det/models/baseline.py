@@ -82,7 +82,8 @@ class _StageOne(nn.Module):
         if batch.has_targets:
             losses = self.head.loss(pred, batch.gt_boxes, batch.gt_labels, batch.gt_valid)
         detections = self.head.detect(pred, score_threshold) if decode else None
-        return BaselineOutput(local_bev=local_bev, global_bev=global_bev, detections=detections, losses=losses)
+        return BaselineOutput(local_bev=local_bev, global_bev=global_bev, detections=detections, losses=losses,
+                              predictions=pred)
 
 
 class BaselineDetector(_StageOne):

@@ -176,3 +176,41 @@ def test_bench_speed_with_a_checkpoint_uses_its_embedded_config(world, tmp_path)
                  "--warmup", "1", "--no-progress", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
     assert res["preset"] == "tiny" and res["weights"] == "checkpoint" and res["frames"] == 2
+
+
+def test_tracks_scope_with_the_frozen_head_reruns_the_head_only_near_the_tracks(world, monkeypatch):
+    """``fusion_scope: tracks`` and stage 1's head: streaming re-runs the head on the touched cells and takes
+    stage 1's predictions elsewhere; the detections equal those of the head over the whole fused map."""
+    model, cfg = restore_stage2(world, "model.stage2.fusion_scope=tracks", "model.stage2.train_head=false")
+    ds = open_dataset(world.data, cfg, load_images=True)
+    assert model.shares_head()
+    frames = [ds.read(f) for f in ds.clips()[0].frame_ids]
+    calls = []
+    real = model.stage2.head.at_cells
+    monkeypatch.setattr(model.stage2.head, "at_cells", lambda *a: calls.append(1) or real(*a))
+    model.reset()
+    fast = [model.step(f) for f in frames]
+    assert len(calls) == len(frames)  # the sparse head path ran at every step
+    monkeypatch.setattr(type(model), "shares_head", lambda self: False)
+    model.reset()
+    full = [model.step(f) for f in frames]
+    assert len(calls) == len(frames)
+    for a, b in zip(fast, full):
+        assert a.boxes.shape == b.boxes.shape
+        torch.testing.assert_close(a.scores, b.scores, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(a.boxes, b.boxes, rtol=1e-5, atol=1e-5)
+    model.reset()
+    alone = [model.stage1(collate_one(model, cfg, f)).detections.above(cfg.model.head.score_threshold)
+             for f in frames]
+    assert any(a.scores.shape != s.scores.shape or not torch.equal(a.scores, s.scores) for a, s in zip(fast, alone))
+    # a head that differs from stage 1's is never mixed with stage 1's predictions
+    with torch.no_grad():
+        model.stage2.head.conv_cls.bias.add_(0.01)
+    monkeypatch.undo()
+    assert not model.shares_head()
+
+
+def collate_one(model, cfg, frame):
+    from m3det.data.pipeline import Pipeline, collate
+
+    return collate([Pipeline(cfg, train=False)(frame.replace(labels=None))])

@@ -13,6 +13,12 @@ anchor head (and its weights) applies. With ``fusion_identity_init`` the block i
 a ReLU), so stage 2 starts exactly as stage 1 in training as in evaluation (an identity convolution followed by
 BN does not: in training BN normalises F_G with the batch's statistics and the ReLU then halves it). The scale
 gets a gradient at the first step and the temporal path from the second.
+
+``scope="tracks"`` (``model.stage2.fusion_scope``) applies the block only at the cells within the convolution's
+reach of a written cell (its 3x3 dilation, :func:`sparse_conv`'s targets) and keeps F_G,t elsewhere; BN then
+normalises over those cells alone. Stage 2 can change the detections only near its trajectories, and its cost
+follows the number of tracks rather than the map's size: :meth:`TemporalFusion.at_cells` returns just the
+touched cells, which the head can read without the full map (second_stage.py).
 """
 
 from __future__ import annotations
@@ -27,7 +33,8 @@ from m3det.models.grid import BEVGrid
 from m3det.models.norm import BN_EPS, BN_MOMENTUM
 from m3det.structures import TrajectoryBatch
 
-__all__ = ["footprint_cells", "reprojection_cells", "reproject", "sparse_conv", "TemporalFusion", "FUSION_KERNEL"]
+__all__ = ["footprint_cells", "reprojection_cells", "reproject", "sparse_conv", "conv_at", "TemporalFusion",
+           "FUSION_KERNEL"]
 
 FUSION_KERNEL = 3
 """The CBR convolution's kernel (3x3, as BEVFusion's ConvFuser)."""
@@ -119,12 +126,15 @@ class TemporalFusion(nn.Module):
         grid: F_G's grid.
         footprint: ``model.stage2.footprint_reprojection``.
         identity_init: ``model.stage2.fusion_identity_init``.
+        scope: ``model.stage2.fusion_scope`` (``map`` or ``tracks``).
     """
 
     def __init__(self, current_channels: int, temporal_channels: list[int], grid: BEVGrid, footprint: bool,
-                 identity_init: bool):
+                 identity_init: bool, scope: str = "map"):
         super().__init__()
-        self.grid, self.footprint = grid, footprint
+        if scope not in ("map", "tracks"):
+            raise ValueError(f"fusion scope must be map or tracks, got {scope!r}")
+        self.grid, self.footprint, self.scope = grid, footprint, scope
         self.temporal_channels = list(temporal_channels)
         c_in = sum(temporal_channels) + current_channels
         self.conv = nn.Conv2d(c_in, current_channels, FUSION_KERNEL, padding=FUSION_KERNEL // 2, bias=False)
@@ -134,8 +144,10 @@ class TemporalFusion(nn.Module):
             nn.init.zeros_(self.norm.weight)
 
     def forward(self, current: torch.Tensor, temporal: list[torch.Tensor], traj: TrajectoryBatch) -> torch.Tensor:
-        if len(temporal) != len(self.temporal_channels):
-            raise ValueError(f"fusion expects {len(self.temporal_channels)} temporal features, got {len(temporal)}")
+        if self.scope == "tracks":
+            target, value = self.at_cells(current, temporal, traj)
+            return scatter_cells(current, target, value)
+        self._check(temporal)
         if self.training:
             canvases = reproject(temporal, traj, self.grid, current.shape[0], self.footprint)
             x = torch.cat([*canvases, current], dim=1)
@@ -143,6 +155,35 @@ class TemporalFusion(nn.Module):
         else:
             out = self._conv_bn_sparse(current, temporal, traj)
         return torch.relu(current + out if self.residual else out)
+
+    def _check(self, temporal: list[torch.Tensor]) -> None:
+        if len(temporal) != len(self.temporal_channels):
+            raise ValueError(f"fusion expects {len(self.temporal_channels)} temporal features, got {len(temporal)}")
+
+    def at_cells(self, current: torch.Tensor, temporal: list[torch.Tensor], traj: TrajectoryBatch
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``scope="tracks"``: the fused map where it differs from F_G,t.
+
+        Returns:
+            ``(target [Q], value [Q, C])``: the flat cells ``(b * H + row) * W + col`` within the kernel's reach of
+            a reprojected track (ascending, distinct) and the block's output there; every other cell is F_G,t.
+        """
+        self._check(temporal)
+        c_t = sum(self.temporal_channels)
+        weight, bn = self.conv.weight, self.norm
+        cell, track = reprojection_cells(traj, self.grid, current.shape[0], self.footprint)
+        if len(cell) == 0:
+            # no cell changes; the zero term keeps every parameter in the graph (DDP reduces all of them each step)
+            zero = sum(p.sum() for p in self.parameters()) * 0.0
+            return cell, current.new_zeros(0, current.shape[1]) + zero.to(current.dtype)
+        feats = torch.cat([v[track] for v in temporal], dim=1).to(current.dtype)  # [P, C_t]
+        target, value = sparse_conv(feats, cell, weight[:, :c_t].to(current.dtype), self.grid.shape, current.shape[0])
+        value = value + conv_at(current, target, weight[:, c_t:].to(current.dtype))  # [Q, C]
+        # BN over the Q touched cells (at least 4: a written cell and its in-grid neighbours)
+        value = F.batch_norm(value, bn.running_mean, bn.running_var, bn.weight, bn.bias, self.training,
+                             bn.momentum, bn.eps).to(current.dtype)
+        here = cells_of(current, target)
+        return target, torch.relu(here + value if self.residual else value)
 
     def _conv_bn_sparse(self, current: torch.Tensor, temporal: list[torch.Tensor], traj: TrajectoryBatch
                         ) -> torch.Tensor:
@@ -207,3 +248,32 @@ def sparse_conv(feats: torch.Tensor, cell: torch.Tensor, weight: torch.Tensor, s
     padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])])
     value = torch.einsum("qijc,ocij->qo", padded[src], weight)
     return target, value
+
+
+def cells_of(x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``[Q, C]`` the values of a ``[B, C, H, W]`` map at the flat cells ``target`` (``(b * H + row) * W + col``)."""
+    B, C, H, W = x.shape
+    return x.permute(0, 2, 3, 1).reshape(B * H * W, C)[target]
+
+
+def scatter_cells(x: torch.Tensor, target: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    """A copy of the ``[B, C, H, W]`` map ``x`` with ``[Q, C]`` ``value`` at the distinct flat cells ``target``."""
+    B, C, H, W = x.shape
+    out = x.permute(0, 2, 3, 1).reshape(B * H * W, C).clone()
+    out = out.index_copy(0, target, value.to(out.dtype))
+    return out.view(B, H, W, C).permute(0, 3, 1, 2)
+
+
+def conv_at(x: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """A zero-padded, stride-1 cross-correlation of the ``[B, C_in, H, W]`` map ``x`` evaluated only at the flat
+    output cells ``target [Q]`` (``(b * H + row) * W + col``): ``[Q, C_out]``, equal to
+    ``F.conv2d(x, weight, padding=k // 2)`` there up to float rounding (``weight``: ``[C_out, C_in, k, k]``, k odd)."""
+    B, C, H, W = x.shape
+    k = weight.shape[-1]
+    half = k // 2
+    Hp, Wp = H + 2 * half, W + 2 * half
+    padded = F.pad(x, (half, half, half, half)).permute(0, 2, 3, 1).reshape(B * Hp * Wp, C)
+    b, row, col = target // (H * W), (target // W) % H, target % W
+    offs = torch.arange(k, device=target.device)  # output (r, c) reads padded (r + i, c + j)
+    src = (b[:, None, None] * Hp + row[:, None, None] + offs[None, :, None]) * Wp + col[:, None, None] + offs[None, None, :]
+    return torch.einsum("qijc,ocij->qo", padded[src], weight)

@@ -57,7 +57,8 @@ class SecondStage(nn.Module):
                            s2.sampling_points)
             self.mstr_local = MSTR(c_g, s2.mstr_heads, s2.use_mstr)
         branches = int(s2.use_lga) + int(s2.use_goa)
-        self.fusion = TemporalFusion(c, [c_g] * branches, grid, s2.footprint_reprojection, s2.fusion_identity_init)
+        self.fusion = TemporalFusion(c, [c_g] * branches, grid, s2.footprint_reprojection, s2.fusion_identity_init,
+                                     s2.fusion_scope)
         self.head = AnchorHead(c, cfg.model.head, grid)
 
     @classmethod
@@ -106,8 +107,17 @@ class SecondStage(nn.Module):
         return self.fusion(current_global, self.temporal_features(traj, crops, radar), traj)
 
     def forward(self, current_global: torch.Tensor, traj: TrajectoryBatch, crops: TrajectoryCrops,
-                radar: HistoryRadar | None = None) -> HeadPredictions:
-        """``[B, C, H, W]`` F_G,t of the current frames, their trajectories and history crops -> head predictions."""
+                radar: HistoryRadar | None = None, base: HeadPredictions | None = None) -> HeadPredictions:
+        """``[B, C, H, W]`` F_G,t of the current frames, their trajectories and history crops -> head predictions.
+
+        Args:
+            base: this head's predictions on ``current_global`` itself (streaming with stage 1's head frozen: stage
+                1's own). With ``fusion_scope: tracks`` the fused map is F_G,t outside the touched cells, so the
+                head then re-runs only on those cells and ``base`` gives the rest.
+        """
+        if base is not None and self.fusion.scope == "tracks":
+            target, value = self.fusion.at_cells(current_global, self.temporal_features(traj, crops, radar), traj)
+            return self.head.at_cells(value, target, base)
         return self.head(self.fuse(current_global, traj, crops, radar))
 
     def loss(self, pred: HeadPredictions, gt_boxes: torch.Tensor, gt_labels: torch.Tensor,

@@ -178,3 +178,95 @@ def test_inference_convolution_equals_the_dense_one(residual):
     dense0 = (dense0 - bn.running_mean[:, None, None]) / torch.sqrt(bn.running_var[:, None, None] + bn.eps)
     dense0 = dense0 * bn.weight[:, None, None] + bn.bias[:, None, None]
     torch.testing.assert_close(got0, torch.relu(current + dense0 if residual else dense0), rtol=1e-5, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------ fusion_scope: tracks
+def _trained_looking(fusion):
+    with torch.no_grad():
+        fusion.norm.weight.uniform_(0.5, 1.5)
+        fusion.norm.bias.uniform_(-0.2, 0.2)
+        fusion.norm.running_mean.uniform_(-0.5, 0.5)
+        fusion.norm.running_var.uniform_(0.5, 2.0)
+    return fusion
+
+
+def _scope_case():
+    boxes = [[0.4, 0.4, 0, 2.0, 1.0, 1.5, 0.3],   # the grid's corner
+             [5.5, 5.5, 0, 3.0, 1.0, 1.5, 0.0],
+             [5.8, 5.2, 0, 2.0, 2.0, 1.5, 0.7],   # overlaps the previous one
+             [2.5, 7.5, 0, 3.0, 1.0, 1.5, 0.0]]   # sample 1
+    traj = trajectories(boxes, [[0, 0], [5, 5], [5, 5], [7, 2]], [0.9, 0.4, 0.8, 0.7], [0, 0, 0, 1])
+    return traj, torch.relu(torch.randn(2, 6, 10, 10)), [torch.randn(4, 4), torch.randn(4, 3)]
+
+
+def _reach(traj, batch_size=2):
+    """[B, H, W] bool: the 3x3 dilation of the written cells (max-pooling the written-cell indicator)."""
+    written, = reproject([torch.ones(traj.num_trajectories, 1)], traj, GRID, batch_size, footprint=True)
+    return torch.nn.functional.max_pool2d(written, 3, stride=1, padding=1)[:, 0] > 0
+
+
+@pytest.mark.parametrize("residual", [False, True])
+@pytest.mark.parametrize("mode", ["eval", "train"])
+def test_tracks_scope_applies_the_block_only_near_the_tracks(residual, mode):
+    """``scope="tracks"``: the dense block at the reach of the written cells (BN over those cells alone in
+    training), F_G,t untouched everywhere else."""
+    torch.manual_seed(2)
+    fusion = _trained_looking(TemporalFusion(6, [4, 3], GRID, footprint=True, identity_init=residual,
+                                             scope="tracks")).train(mode == "train")
+    traj, current, temporal = _scope_case()
+    reach = _reach(traj)
+    canvases = reproject(temporal, traj, GRID, batch_size=2, footprint=True)
+    conv = torch.nn.functional.conv2d(torch.cat([*canvases, current], 1), fusion.conv.weight, padding=1)
+    at = conv.permute(0, 2, 3, 1)[reach]  # [Q, C]
+    bn = fusion.norm
+    if mode == "train":
+        mean, var = at.mean(0), at.var(0, unbiased=False)
+    else:
+        mean, var = bn.running_mean, bn.running_var
+    y = (at - mean) / torch.sqrt(var + bn.eps) * bn.weight + bn.bias
+    want = current.permute(0, 2, 3, 1).clone()
+    want[reach] = torch.relu(want[reach] + y if residual else y)
+    before = bn.running_mean.clone()
+    with torch.no_grad():
+        got = fusion(current, temporal, traj)
+    torch.testing.assert_close(got, want.permute(0, 3, 1, 2), rtol=1e-5, atol=1e-5)
+    assert torch.equal(got.permute(0, 2, 3, 1)[~reach], current.permute(0, 2, 3, 1)[~reach])
+    assert 4 <= int(reach.sum()) < reach.numel() // 2
+    if mode == "train":  # the running mean moves towards the touched cells' batch mean
+        torch.testing.assert_close(bn.running_mean, (1 - bn.momentum) * before + bn.momentum * mean)
+    else:
+        assert torch.equal(bn.running_mean, before)
+
+
+def test_tracks_scope_starts_as_the_identity_and_keeps_every_parameter_in_the_graph():
+    torch.manual_seed(3)
+    fusion = TemporalFusion(6, [4, 3], GRID, footprint=True, identity_init=True, scope="tracks").train()
+    traj, current, temporal = _scope_case()
+    assert torch.equal(fusion(current, temporal, traj), current)
+    # no trajectories: F_G,t itself, and still a (zero) gradient for every parameter (DDP reduces them all)
+    empty = TrajectoryBatch.empty(1, 1)
+    out = fusion(current, [torch.zeros(0, 4), torch.zeros(0, 3)], empty)
+    assert torch.equal(out, current)
+    out.sum().backward()
+    assert all(p.grad is not None and not p.grad.any() for p in fusion.parameters())
+
+
+def test_head_at_cells_equals_the_head_on_the_changed_map():
+    from m3det.config import load
+    from m3det.models.anchor_head import AnchorHead
+
+    torch.manual_seed(4)
+    cfg = load("synthetic")
+    grid = BEVGrid.from_range([0.0, 0.0, -3.0, 10.0, 10.0, 2.0], [1.0, 1.0])
+    head = AnchorHead(6, cfg.model.head, grid)
+    current = torch.relu(torch.randn(2, 6, 10, 10))
+    target = torch.tensor([0, 11, 57, 99, 100, 163])  # both samples, the map's corners
+    value = torch.randn(len(target), 6)
+    changed = current.permute(0, 2, 3, 1).reshape(200, 6).clone()
+    changed[target] = value
+    want = head(changed.view(2, 10, 10, 6).permute(0, 3, 1, 2))
+    base = head(current)
+    got = head.at_cells(value, target, base)
+    for name in ("cls_logits", "box_deltas", "dir_logits"):
+        torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=1e-5, atol=1e-6)
+        assert not torch.equal(getattr(base, name), getattr(got, name))  # base itself is left as it was
