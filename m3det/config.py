@@ -436,6 +436,10 @@ class TrainingConfig(_Strict):
     """``cosine``: fraction of the steps with a linear warm-up from ``lr * cosine_min_lr_ratio``."""
     cosine_min_lr_ratio: float = Field(0.01, ge=0, le=1)
     """``cosine``: the learning rate decays to ``lr * cosine_min_lr_ratio``."""
+    ema_decay: float = Field(0.0, ge=0, lt=1)
+    """An exponential moving average of the weights (parameters and BN statistics), updated after every step
+    with decay ``min(ema_decay, (1 + k) / (10 + k))`` at update k; validation, ``best.pt`` and ``last.pt``'s
+    ``model`` then hold the average (the training weights travel in ``train_model`` for ``--resume``). 0: off."""
     freeze_bn: bool = False
     """BatchNorm layers use and keep their running statistics (fine-tuning, or exact DDP equivalence on CPU)."""
     checkpoint_every: int = Field(0, ge=0)

@@ -31,6 +31,7 @@ from m3det.engine import distributed as D
 from m3det.engine.amp import autocast_context, check_amp, make_grad_scaler
 from m3det.engine.checkpoint import (capture_rng, load_model_state, read_checkpoint, remove_stale_temps, restore_rng,
                                     save_checkpoint)
+from m3det.engine.ema import ModelEMA
 from m3det.engine.evaluate import EvalReport, evaluate_split
 from m3det.engine.frames import FrameDataset, SkipLog, make_loader
 from m3det.engine.metrics_log import MetricsLog
@@ -139,6 +140,7 @@ class _Trainer:
             self.train_set = self.stage.training_set(cfg, self.ds, self.train_ids, model, self.inputs)
         self.model = D.wrap_model(model, ctx, t.sync_bn)
         self.bare = D.unwrap(self.model)
+        self.ema = ModelEMA(self.bare, t.ema_decay) if t.ema_decay > 0 else None
         self.optimizer = build_optimizer(self.bare, t)
         self.steps_per_epoch = EpochBatchSampler.batches_per_epoch(len(self.train_ids), t.batch_size, ctx.world_size)
         self.epochs = self.stage.epochs(cfg)
@@ -175,7 +177,12 @@ class _Trainer:
         if world != self.ctx.world_size:
             raise ConfigError(f"--resume: the run was trained by {world} process(es); resume it with the same "
                               f"number (this is {self.ctx.world_size})")
-        load_model_state(self.bare, ckpt["model"], source=str(self.rd.last))
+        if (self.ema is not None) != ("train_model" in ckpt):
+            raise ConfigError(f"--resume: {self.rd.last} was trained with training.ema_decay "
+                              f"{'> 0' if 'train_model' in ckpt else '0'}; resume it with the same setting")
+        load_model_state(self.bare, ckpt.get("train_model", ckpt["model"]), source=str(self.rd.last))
+        if self.ema is not None:
+            self.ema.load_state_dict({"module": ckpt["model"], "updates": ckpt["ema_updates"]})
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
         self.scaler.load_state_dict(ckpt["scaler"])
@@ -190,9 +197,16 @@ class _Trainer:
             self.log.truncate_after(self.global_step)
 
     # ------------------------------------------------------------------------------------- checkpoints
+    @property
+    def evaluated(self) -> nn.Module:
+        """The weights that validation scores and checkpoints offer as ``model``: the EMA when it is on."""
+        return self.bare if self.ema is None else self.ema.module
+
     def _payload(self) -> dict:
+        extra = {} if self.ema is None else {"train_model": self.bare.state_dict(), "ema_updates": self.ema.updates}
         return {
-            "stage": self.stage.name, "model": self.bare.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "stage": self.stage.name, "model": self.evaluated.state_dict(), **extra,
+            "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(), "rng": capture_rng(),
             "epoch": self.epoch, "step_in_epoch": self.step_in_epoch, "global_step": self.global_step,
             "best": self.best, "last_val": self.last_val, "last_losses": self.last_losses,
@@ -223,6 +237,8 @@ class _Trainer:
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update(self.bare)
         vals = losses.as_floats()
         vals["grad_norm"] = float(grad_norm)
         return vals
@@ -246,7 +262,7 @@ class _Trainer:
     def _validate(self) -> dict | None:
         report: EvalReport | None = None
         if self.ctx.is_main and self.val_ids:
-            report = evaluate_split(self.bare, self.ds, self.val_ids, self.cfg, self.ctx.device,
+            report = evaluate_split(self.evaluated, self.ds, self.val_ids, self.cfg, self.ctx.device,
                                     self.rd.val_detections, self.stage.predict, progress=self.progress,
                                     desc=f"val epoch {self.epoch + 1}")
             self.skip.merge(report.skipped)

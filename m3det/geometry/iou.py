@@ -191,56 +191,55 @@ def _polygon_intersection(ca: Tensor, cb: Tensor) -> Tensor:
     return area.clamp(min=0)
 
 
-def _hull_chain(sorted_pts: Tensor) -> tuple[Tensor, Tensor]:
-    """One monotone chain over ``[P, K, 2]`` points in sweep order: ``[P, K]`` stacked positions and ``[P]`` size.
-
-    A point stays only while it is strictly right of the chord that would skip it, so collinear points and exact
-    duplicates go. The test is an exact sign, deliberately without tolerance: near-vertical edges whose x differ
-    by a few ulps are swept out of order along the edge, and only the exact sign (differences of nearby floats
-    are exact) keeps their end points; a tolerance would drop them and the hull would lose a whole sliver.
-    """
-    n_pts = sorted_pts.shape[1]
-    batch = torch.arange(len(sorted_pts), device=sorted_pts.device)
-    stack = torch.zeros(sorted_pts.shape[:2], dtype=torch.long, device=sorted_pts.device)
-    size = torch.ones_like(batch)
-    for k in range(1, n_pts):
-        new = sorted_pts[:, k]
-        for _ in range(k - 1):  # at most k-1 points can be popped before pushing point k
-            below = sorted_pts[batch, stack[batch, (size - 2).clamp(min=0)]]
-            top = sorted_pts[batch, stack[batch, size - 1]]
-            strictly_right = _cross(new - below, top - below) < 0
-            size = size - ((size >= 2) & ~strictly_right).long()
-        stack[batch, size] = k
-        size = size + 1
-    return stack, size
-
-
-def _chain_twice_area(pts: Tensor, order: Tensor, stack: Tensor, size: Tensor) -> Tensor:
-    """``[P]`` sum of cross(p_i, p_i+1) along a chain (its shoelace share), differentiable in ``pts``."""
-    idx = order.gather(1, stack)
-    chain = pts.gather(1, idx[..., None].expand(-1, -1, 2))
-    edge_used = torch.arange(stack.shape[1] - 1, device=pts.device)[None] < (size - 1)[:, None]
-    terms = _cross(chain[:, :-1], chain[:, 1:])
-    return torch.where(edge_used, terms, torch.zeros_like(terms)).sum(1)
+def _cyclic_neighbours(alive: Tensor) -> tuple[Tensor, Tensor]:
+    """``[P, K]`` index of the previous and of the next alive slot of each slot of ``alive [P, K]``, cyclically."""
+    P, K = alive.shape
+    pos = torch.arange(K, device=alive.device).expand(P, K)
+    prefix = torch.where(alive, pos, -1).cummax(1).values  # last alive slot at or before i
+    suffix = torch.where(alive, pos, K).flip(1).cummin(1).values.flip(1)  # first alive slot at or after i
+    before = torch.cat([prefix.new_full((P, 1), -1), prefix[:, :-1]], 1)
+    after = torch.cat([suffix[:, 1:], suffix.new_full((P, 1), K)], 1)
+    return (torch.where(before < 0, prefix[:, -1:], before), torch.where(after >= K, suffix[:, :1], after))
 
 
 def _pair_hull_area(pts: Tensor) -> Tensor:
-    """``[P]`` area of the convex hull of ``[P, K, 2]`` points: Andrew's monotone chain, batched over P.
+    """``[P]`` area of the convex hull of ``[P, K, 2]`` points, batched over P in a few whole-batch passes.
 
-    Points are swept in exact lexicographic (x, y) order, which needs no angle comparisons; the chain decisions
-    run on detached coordinates (no gradient), the area is differentiable.
+    The points are put in angular order around their mean (inside the hull; ties: farthest first) and exact
+    duplicates dropped. That polygon is star-shaped about the mean, and a vertex at which it does not turn left
+    is no hull vertex (a hull vertex has both neighbours strictly on one side of a line through it), so such
+    vertices go, pass after pass, until all turns are left: the hull. A handful of passes (each costs the same for
+    the whole batch, unlike a point-by-point chain); the decisions use detached coordinates, the shoelace area
+    is differentiable.
     """
+    K = pts.shape[1]
     rel = pts - pts.mean(1, keepdim=True)
     flat = rel.detach()
-    by_y = flat[..., 1].argsort(dim=1, stable=True)
-    order = by_y.gather(1, flat[..., 0].gather(1, by_y).argsort(dim=1, stable=True))
-    swept = flat.gather(1, order[..., None].expand_as(flat))
-    # both chains in one batched pass (rows are independent; the pass's cost is per call, not per row)
-    stack, size = _hull_chain(torch.cat([swept, swept.flip(1)]))
-    n = len(swept)
-    twice = (_chain_twice_area(rel, order, stack[:n], size[:n])
-             + _chain_twice_area(rel, order.flip(1), stack[n:], size[n:]))
-    return 0.5 * twice
+    by_radius = flat.norm(dim=-1).argsort(dim=1, descending=True, stable=True)
+    angle = torch.atan2(flat[..., 1], flat[..., 0]).gather(1, by_radius)
+    order = by_radius.gather(1, angle.argsort(dim=1, stable=True))
+    ring = flat.gather(1, order[..., None].expand(-1, -1, 2))
+    # equal points have equal angles and radii, so they sit side by side in the ring: keep the first of each run
+    alive = torch.ones_like(ring[..., 0], dtype=torch.bool)
+    alive[:, 1:] = (ring[:, 1:] != ring[:, :-1]).any(-1)
+
+    def at(x: Tensor, idx: Tensor) -> Tensor:
+        return x.gather(1, idx[..., None].expand(-1, -1, 2))
+
+    for _ in range(K):
+        prev, nxt = _cyclic_neighbours(alive)
+        turn = _cross(ring - at(ring, prev), at(ring, nxt) - ring)
+        not_left = alive & (turn <= 0)
+        # Not two neighbours in one pass: of two near-duplicate corners rounding may make both turns non-left,
+        # and exactly one of them must stay; the next pass looks again.
+        drop = not_left & ~not_left.gather(1, prev)
+        if not bool(drop.any()):
+            break
+        alive = alive & ~drop
+    _, nxt = _cyclic_neighbours(alive)
+    ring = at(rel, order)
+    terms = _cross(ring, at(ring, nxt))
+    return 0.5 * torch.where(alive, terms, torch.zeros_like(terms)).sum(1)
 
 
 def _hull_of_pair(ca: Tensor, cb: Tensor) -> Tensor:
@@ -417,31 +416,51 @@ def _inscribed_lens_area(d: Tensor, r1: Tensor, r2: Tensor) -> Tensor:
     return torch.where(d <= large - small, full, torch.where(d >= r1 + r2, torch.zeros_like(d), partial))
 
 
+DISC_CHAIN = (-1.0, 0.0, 1.0)
+"""Where NMS's inscribed discs sit along a box's long axis, in units of ``(long - short) / 2`` from the centre:
+three discs of the short side's diameter (both ends and the middle) fill an elongated box far better than one."""
+
+
+def _disc_chain_overlap(b: Tensor, ia: Tensor, ib: Tensor) -> Tensor:
+    """``[P]`` a lower bound on the intersection area of the boxes ``b[ia]``, ``b[ib]`` (``[N, 5|7]``, float64): the
+    largest lens of a disc of the one box's chain (:data:`DISC_CHAIN`) with a disc of the other's. Each disc lies
+    inside its box, so each lens lies inside both."""
+    x, y, l, w, yaw = _bev_params(b, "rotated_nms")
+    radius = 0.5 * torch.minimum(l, w)
+    half = 0.5 * (torch.maximum(l, w) - torch.minimum(l, w))
+    ax = torch.where(l >= w, torch.cos(yaw), -torch.sin(yaw)) * half  # towards the ends of the long side
+    ay = torch.where(l >= w, torch.sin(yaw), torch.cos(yaw)) * half
+    k = torch.tensor(DISC_CHAIN, dtype=b.dtype, device=b.device)
+    xa, ya = x[ia, None] + k * ax[ia, None], y[ia, None] + k * ay[ia, None]  # [P, 3] disc centres
+    xb, yb = x[ib, None] + k * ax[ib, None], y[ib, None] + k * ay[ib, None]
+    d = torch.hypot(xa[:, :, None] - xb[:, None], ya[:, :, None] - yb[:, None])  # [P, 3, 3]
+    return _inscribed_lens_area(d, radius[ia, None, None], radius[ib, None, None]).flatten(1).amax(1)
+
+
 def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
     """``[N, N]`` bool, entry (i, j) for i < j: ``bev_iou(top[i], top[j]) > iou_threshold``; False elsewhere.
 
     Greedy NMS over boxes in score order reads only these entries. A pair is decided without the polygon kernel
-    when it cannot overlap (circumscribed circles apart, or a separating axis) or when the discs inscribed in the
-    two boxes already overlap by more than ``iou_threshold + NMS_BOUND_MARGIN`` of their summed areas (IoU is at
-    least that); the rest get :func:`bev_iou`'s own per-pair arithmetic, so the result is the same.
+    when it cannot overlap (circumscribed circles apart, or a separating axis) or when discs inscribed in the two
+    boxes already overlap by more than ``iou_threshold + NMS_BOUND_MARGIN`` of their summed areas (IoU is at least
+    that, :func:`_disc_chain_overlap`); the rest get :func:`bev_iou`'s own per-pair arithmetic, so the result is
+    the same.
     """
     n = len(top)
     x, y, l, w, _ = _bev_params(top, "rotated_nms")
     over = torch.zeros(n, n, dtype=torch.bool, device=top.device)
     if n < 2:
         return over
-    ia, ib = torch.triu_indices(n, n, offset=1, device=top.device)
+    upper = torch.ones(n, n, dtype=torch.bool, device=top.device).triu(1)
     if iou_threshold < 0:  # every IoU is >= 0
-        over[ia, ib] = True
-        return over
+        return upper
     reach = _circumradius(l, w)
-    near = _circles_meet(x[ia] - x[ib], y[ia] - y[ib], reach[ia], reach[ib])
-    ia, ib = ia[near], ib[near]
+    # one broadcast over the whole matrix: cheaper than gathering the N^2 / 2 pairs first
+    near = _circles_meet(x[:, None] - x[None], y[:, None] - y[None], reach[:, None], reach[None]) & upper
+    ia, ib = torch.nonzero(near, as_tuple=True)
     b = top.detach().to(torch.float64)
-    xd, yd, ld, wd, _ = _bev_params(b, "rotated_nms")
-    lens = _inscribed_lens_area(torch.hypot(xd[ia] - xd[ib], yd[ia] - yd[ib]), 0.5 * torch.minimum(ld, wd)[ia],
-                                0.5 * torch.minimum(ld, wd)[ib])
-    sure = lens > (iou_threshold + NMS_BOUND_MARGIN) * ((ld * wd)[ia] + (ld * wd)[ib])  # IoU >= lens / (A_a + A_b)
+    area = b[:, 3] * b[:, 4] if b.shape[1] == 7 else b[:, 2] * b[:, 3]
+    sure = _disc_chain_overlap(b, ia, ib) > (iou_threshold + NMS_BOUND_MARGIN) * (area[ia] + area[ib])
     over[ia[sure], ib[sure]] = True
     ja, jb = ia[~sure], ib[~sure]
     if len(ja):

@@ -60,8 +60,10 @@ def _kill_mid_epoch(cmd: list[str], env: dict, last: Path, total_steps: int) -> 
         proc.stdout.close()
 
 
-def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(tiny_data, tmp_path, subprocess_env, m3det_exe):
-    cfg = config.load("tiny", OVERRIDES)
+@pytest.mark.parametrize("ema", [False, True])
+def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(tiny_data, tmp_path, subprocess_env, m3det_exe, ema):
+    overrides = OVERRIDES + (["training.ema_decay=0.5"] if ema else [])
+    cfg = config.load("tiny", overrides)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the children run with OMP_NUM_THREADS=1: same reductions, same bits
     try:
@@ -73,7 +75,7 @@ def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(tiny_data, tmp_path,
 
     run = tmp_path / "killed"
     cmd = [*m3det_exe, "train", "--config", "tiny", "--stage", "stage1", "--data", str(tiny_data), "--out", str(run),
-           "--no-progress", *(a for o in OVERRIDES for a in ("--set", o))]
+           "--no-progress", *(a for o in overrides for a in ("--set", o))]
     frozen = _kill_mid_epoch(cmd, subprocess_env, run / "checkpoints" / "last.pt", total)
     assert 0 < frozen["global_step"] < total and frozen["step_in_epoch"] > 0
 
@@ -85,9 +87,12 @@ def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(tiny_data, tmp_path,
     a = read_checkpoint(tmp_path / "ref" / "checkpoints" / "last.pt")
     b = read_checkpoint(run / "checkpoints" / "last.pt")
     assert a["global_step"] == b["global_step"] == total
-    assert a["model"].keys() == b["model"].keys()
-    for k in a["model"]:
-        assert torch.equal(a["model"][k], b["model"][k]), k
+    parts = ["model", "train_model"] if ema else ["model"]
+    assert ("train_model" in a) == ema and a.get("ema_updates") == b.get("ema_updates")
+    for part in parts:
+        assert a[part].keys() == b[part].keys()
+        for k in a[part]:
+            assert torch.equal(a[part][k], b[part][k]), (part, k)
 
     # The resumed run's log is one unbroken run: every step once, the same losses as the reference.
     ref_train = [r for r in read_records(tmp_path / "ref" / "metrics.jsonl") if r["kind"] == "train"]

@@ -253,7 +253,7 @@ def sparse_conv(feats: torch.Tensor, cell: torch.Tensor, weight: torch.Tensor, s
 def cells_of(x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """``[Q, C]`` the values of a ``[B, C, H, W]`` map at the flat cells ``target`` (``(b * H + row) * W + col``)."""
     B, C, H, W = x.shape
-    return x.permute(0, 2, 3, 1).reshape(B * H * W, C)[target]
+    return x.reshape(B, C, H * W)[target // (H * W), :, target % (H * W)]
 
 
 def scatter_cells(x: torch.Tensor, target: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
@@ -267,13 +267,15 @@ def scatter_cells(x: torch.Tensor, target: torch.Tensor, value: torch.Tensor) ->
 def conv_at(x: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """A zero-padded, stride-1 cross-correlation of the ``[B, C_in, H, W]`` map ``x`` evaluated only at the flat
     output cells ``target [Q]`` (``(b * H + row) * W + col``): ``[Q, C_out]``, equal to
-    ``F.conv2d(x, weight, padding=k // 2)`` there up to float rounding (``weight``: ``[C_out, C_in, k, k]``, k odd)."""
+    ``F.conv2d(x, weight, padding=k // 2)`` there up to float rounding (``weight``: ``[C_out, C_in, k, k]``, k odd).
+    Reads the ``k x k`` taps in place (no padded or permuted copy of the map)."""
     B, C, H, W = x.shape
     k = weight.shape[-1]
-    half = k // 2
-    Hp, Wp = H + 2 * half, W + 2 * half
-    padded = F.pad(x, (half, half, half, half)).permute(0, 2, 3, 1).reshape(B * Hp * Wp, C)
+    offs = torch.arange(k, device=target.device) - k // 2
     b, row, col = target // (H * W), (target // W) % H, target % W
-    offs = torch.arange(k, device=target.device)  # output (r, c) reads padded (r + i, c + j)
-    src = (b[:, None, None] * Hp + row[:, None, None] + offs[None, :, None]) * Wp + col[:, None, None] + offs[None, None, :]
-    return torch.einsum("qijc,ocij->qo", padded[src], weight)
+    rows = row[:, None, None] + offs[None, :, None]  # output (r, c) reads input (r + i - k // 2, c + j - k // 2)
+    cols = col[:, None, None] + offs[None, None, :]
+    inside = ((rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)).to(x.dtype)  # [Q, k, k]
+    pos = rows.clamp(0, H - 1) * W + cols.clamp(0, W - 1)
+    taps = x.reshape(B, C, H * W)[b[:, None, None], :, pos] * inside[..., None]  # [Q, k, k, C]
+    return torch.einsum("qijc,ocij->qo", taps, weight)

@@ -9,7 +9,7 @@ from shapely import affinity
 from shapely.geometry import Point, box as shapely_box
 
 from m3det.models.grid import BEVGrid
-from m3det.models.m3.fusion import TemporalFusion, footprint_cells, reproject
+from m3det.models.m3.fusion import TemporalFusion, conv_at, footprint_cells, reproject
 from m3det.structures import TrajectoryBatch
 
 GRID = BEVGrid.from_range([0.0, 0.0, -3.0, 10.0, 10.0, 2.0], [1.0, 1.0])  # 10 x 10 cells of 1 m
@@ -270,3 +270,12 @@ def test_head_at_cells_equals_the_head_on_the_changed_map():
     for name in ("cls_logits", "box_deltas", "dir_logits"):
         torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=1e-5, atol=1e-6)
         assert not torch.equal(getattr(base, name), getattr(got, name))  # base itself is left as it was
+
+
+@pytest.mark.parametrize("k", [1, 3, 5])
+def test_conv_at_equals_conv2d_at_the_cells(k):
+    torch.manual_seed(5)
+    x, weight = torch.randn(2, 3, 6, 7), torch.randn(4, 3, k, k)
+    target = torch.tensor([0, 6, 20, 41, 42, 48, 83])  # corners and edges of both samples
+    want = torch.nn.functional.conv2d(x, weight, padding=k // 2).permute(0, 2, 3, 1).reshape(-1, 4)[target]
+    torch.testing.assert_close(conv_at(x, target, weight), want, rtol=1e-5, atol=1e-5)
