@@ -228,7 +228,9 @@ class M3Detector(nn.Module):
         if st.tracker.begins_clip(frame):
             st.bank.reset()
         tracks = st.tracker.step(frame, output.detections)
-        st.bank.push(BankFrame.from_batch(batch, output, tracks))
+        encoder = self.stage2.radar_encoder  # its pillar map of a frame is computed once, as the frame enters
+        radar_map = None if encoder is None else encoder.frame_map(batch.points, tuple(batch.point_features))
+        st.bank.push(BankFrame.from_batch(batch, output, tracks, radar_map=radar_map))
         n = self.cfg.model.stage2.num_frames
         traj = assemble_trajectories(st.bank, self.cfg.tracking, n)
         crops = self.stage2.crop(traj, st.bank.global_maps(), st.bank.local_maps())
@@ -236,9 +238,8 @@ class M3Detector(nn.Module):
             from m3det.engine.stage2_data import shuffle_generator, shuffle_history
 
             traj, crops = shuffle_history(traj, crops, shuffle_generator(self.cfg.training.seed, frame.frame_id))
-        radar = st.bank.history_radar() if self.stage2.radar_encoder is not None else None
         base = output.predictions if self.shares_head() else None
-        pred = self.stage2(output.global_bev, traj, crops, radar, base)
+        pred = self.stage2(output.global_bev, traj, crops, base=base, pillar_map=st.bank.radar_maps())
         return self.stage2.detect(pred), batch, output
 
     def shares_head(self) -> bool:

@@ -214,3 +214,25 @@ def collate_one(model, cfg, frame):
     from m3det.data.pipeline import Pipeline, collate
 
     return collate([Pipeline(cfg, train=False)(frame.replace(labels=None))])
+
+
+def test_streaming_keeps_each_frames_radar_pillar_map(model_cfg_ds):
+    """The bank keeps the radar-aware encoder's pillar map of each frame (computed as the frame enters); stage 2's
+    temporal features from the kept maps equal those from re-encoding the held frames' points."""
+    model, cfg, ds = model_cfg_ds
+    assert model.stage2.radar_encoder is not None
+    model.reset()
+    n = cfg.model.stage2.num_frames
+    compared = 0
+    for f in ds.clips()[0].frame_ids:
+        model.step(ds.read(f))
+        bank = model.bank
+        traj = assemble_trajectories(bank, cfg.tracking, n)
+        crops = model.stage2.crop(traj, bank.global_maps(), bank.local_maps())
+        with torch.no_grad():
+            kept = model.stage2.temporal_features(traj, crops, pillar_map=bank.radar_maps())
+            again = model.stage2.temporal_features(traj, crops, radar=bank.history_radar())
+        for a, b in zip(kept, again):
+            torch.testing.assert_close(a, b)
+        compared += traj.num_trajectories
+    assert compared > 0

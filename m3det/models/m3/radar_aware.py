@@ -65,6 +65,13 @@ class RadarAwareEncoder(nn.Module):
         canvas = self.pillars(radar.points[:, self.columns], radar.point_frame, frames)
         return canvas.view(radar.batch_size, radar.num_slots, *canvas.shape[1:])
 
+    def frame_map(self, points: torch.Tensor, point_features: tuple[str, ...]) -> torch.Tensor:
+        """``[C_r, H, W]`` the pillar map of one frame's ``[P, F]`` points: what :meth:`pillar_map` gives that
+        frame's slot. Streaming computes it once, when the frame enters the memory bank (weights are frozen)."""
+        radar = HistoryRadar(points=points, point_frame=torch.zeros(len(points), dtype=torch.int64, device=points.device),
+                             batch_size=1, num_slots=1, point_features=tuple(point_features))
+        return self.pillar_map(radar)[0, 0]
+
     def at_cells(self, pillar_map: torch.Tensor, batch: torch.Tensor, slot: torch.Tensor,
                  index: torch.Tensor) -> torch.Tensor:
         """F_r^g at ``[*, 2]`` int64 cells -> ``[*, C_g]``; ``batch`` / ``slot`` broadcast to ``index.shape[:-1]``.

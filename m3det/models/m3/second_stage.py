@@ -77,9 +77,14 @@ class SecondStage(nn.Module):
                                  self.cfg.crop_expansion, candidates=multi)
 
     # ----------------------------------------------------------------------------------------- forward
-    def temporal_features(self, traj: TrajectoryBatch, crops: TrajectoryCrops, radar: HistoryRadar | None = None
-                          ) -> list[torch.Tensor]:
-        """``[F_S^L, F_S^G]`` (those of the enabled branches), each ``[R, C_g]``."""
+    def temporal_features(self, traj: TrajectoryBatch, crops: TrajectoryCrops, radar: HistoryRadar | None = None,
+                          pillar_map: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """``[F_S^L, F_S^G]`` (those of the enabled branches), each ``[R, C_g]``.
+
+        Args:
+            radar: the history frames' radar points (the radar-aware encoder's input), or
+            pillar_map: their ``[B, S, C_r, H, W]`` pillar maps already computed (streaming keeps one per frame).
+        """
         out = []
         if self.lga is not None:
             if crops.ref_window is None:
@@ -92,33 +97,32 @@ class SecondStage(nn.Module):
             feats = candidate_features(crops, multi)
             f_r = None
             if self.radar_encoder is not None:
-                if radar is None:
+                if pillar_map is None and radar is None:
                     raise ValueError("GOA with radar guidance needs the history radar points")
-                pillar_map = self.radar_encoder.pillar_map(radar)
+                if pillar_map is None:
+                    pillar_map = self.radar_encoder.pillar_map(radar)
                 f_r = self.radar_encoder.at_cells(pillar_map, traj.batch_index[:, None, None],
                                                   traj.history_slot[:, :, None], index)
             a_g = self.goa(feats, index, valid, f_r)  # [R, n, C_g]
             out.append(self.mstr_global(a_g, traj.time_offset, traj.ref_valid))
         return out
 
-    def fuse(self, current_global: torch.Tensor, traj: TrajectoryBatch, crops: TrajectoryCrops,
-             radar: HistoryRadar | None = None) -> torch.Tensor:
-        """The fused map ``[B, C, H, W]`` the head reads."""
-        return self.fusion(current_global, self.temporal_features(traj, crops, radar), traj)
-
     def forward(self, current_global: torch.Tensor, traj: TrajectoryBatch, crops: TrajectoryCrops,
-                radar: HistoryRadar | None = None, base: HeadPredictions | None = None) -> HeadPredictions:
+                radar: HistoryRadar | None = None, base: HeadPredictions | None = None,
+                pillar_map: torch.Tensor | None = None) -> HeadPredictions:
         """``[B, C, H, W]`` F_G,t of the current frames, their trajectories and history crops -> head predictions.
 
         Args:
             base: this head's predictions on ``current_global`` itself (streaming with stage 1's head frozen: stage
                 1's own). With ``fusion_scope: tracks`` the fused map is F_G,t outside the touched cells, so the
                 head then re-runs only on those cells and ``base`` gives the rest.
+            pillar_map: as in :meth:`temporal_features`.
         """
+        temporal = self.temporal_features(traj, crops, radar, pillar_map)
         if base is not None and self.fusion.scope == "tracks":
-            target, value = self.fusion.at_cells(current_global, self.temporal_features(traj, crops, radar), traj)
+            target, value = self.fusion.at_cells(current_global, temporal, traj)
             return self.head.at_cells(value, target, base)
-        return self.head(self.fuse(current_global, traj, crops, radar))
+        return self.head(self.fusion(current_global, temporal, traj))
 
     def loss(self, pred: HeadPredictions, gt_boxes: torch.Tensor, gt_labels: torch.Tensor,
              gt_valid: torch.Tensor) -> DetectionLosses:

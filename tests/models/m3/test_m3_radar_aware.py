@@ -74,3 +74,14 @@ def test_config_errors_name_stage2_keys():
         RadarAwareConfig(context_kernel=2)
     with pytest.raises(ValueError, match="differ"):
         encoder().pillar_map(HistoryRadar(torch.zeros(0, 3), torch.zeros(0, dtype=torch.long), 1, 1, ("x", "y", "z")))
+
+
+def test_frame_map_is_the_frames_slot_of_the_pillar_map():
+    """Streaming computes each frame's pillar map once (frame_map); it is that frame's slot of the map of all."""
+    enc = encoder()
+    radar = history(seed=2, B=1, S=3)
+    together = enc.pillar_map(radar)  # [1, 3, C_r, H, W]
+    for slot in range(3):
+        alone = enc.frame_map(radar.points[radar.point_frame == slot], USED)
+        torch.testing.assert_close(alone, together[0, slot])
+        assert alone.abs().sum() > 0
