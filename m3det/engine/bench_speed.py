@@ -8,6 +8,7 @@ a fixed torch thread count, medians over the frames after the warm-up:
 * ``stage2``: :meth:`~m3det.engine.stream.M3Detector.step_outputs` on the frame: the pipeline, stage 1 decoded down
   to the tracker's lower ``tracker_score_threshold`` (NMS over the extra low boxes is M3's cost, so it is counted
   here and not in ``stage1``), the tracker, the memory-bank push, trajectory assembly, the crops, stage 2 and its NMS;
+  :class:`~m3det.engine.timing.PartTimer` splits this step into its parts (``parts_ms``, a second table);
 * ``naive``: what the memory bank avoids: the same stage-1 modules run again, batched, on the ``n - 1`` previous
   frames of the window every step for their F_G and F_L (their pipeline samples are kept, so only the network is
   repeated; their detections are the tracker's already, so nothing is decoded), plus the step.
@@ -32,6 +33,7 @@ from tqdm import tqdm
 
 from m3det.config import Config
 from m3det.data.pipeline import Pipeline, collate
+from m3det.engine.timing import PartTimer
 from m3det.errors import ConfigError
 from m3det.structures import Frame
 
@@ -75,6 +77,9 @@ class SpeedResult:
     stage2_params: int
     tracks_per_frame: float
     weights: str
+    parts_ms: dict[str, float] = field(default_factory=dict)
+    """Median milliseconds of each part of the streaming step (:class:`~m3det.engine.timing.PartTimer` sections;
+    their sum is close to ``stage2_ms``, which is timed around the whole step)."""
     per_frame: dict[str, list[float]] = field(default_factory=dict)
 
     def as_dict(self, per_frame: bool = False) -> dict:
@@ -150,6 +155,7 @@ def measure_speed(model, frames: Sequence[Frame], cfg: Config, device: torch.dev
     n = cfg.model.stage2.num_frames
     history: list = []  # pipeline samples of the previous frames (the naive path re-runs stage 1 on them)
     t1, t2, tn, tracks = [], [], [], []
+    parts: dict[str, list[float]] = {}
     for i, frame in enumerate(tqdm(frames, desc=desc, disable=not progress, leave=False, dynamic_ncols=True)):
         unlabelled = frame.replace(labels=None)
         _sync(device)
@@ -158,7 +164,8 @@ def measure_speed(model, frames: Sequence[Frame], cfg: Config, device: torch.dev
         model.stage1(collate([sample]).to(device), decode=True, score_threshold=cfg.model.head.score_threshold)
         _sync(device)
         b = time.perf_counter()
-        model.step_outputs(frame)
+        timer = PartTimer(device)
+        model.step_outputs(frame, timer)
         _sync(device)
         c = time.perf_counter()
         past = history[-(n - 1):] if n > 1 else []
@@ -173,6 +180,8 @@ def measure_speed(model, frames: Sequence[Frame], cfg: Config, device: torch.dev
             t2.append((c - b) * MS)
             tn.append((d - c + c - b) * MS)
             tracks.append(len(model.clip_tracker.tracker))  # live tracks (stage 2 refines those matched or just missed)
+            for name, ms in timer.parts.items():
+                parts.setdefault(name, []).append(ms)
     s1, s2, sn = statistics.median(t1), statistics.median(t2), statistics.median(tn)
     return SpeedResult(preset=cfg.name, device=str(device), threads=torch.get_num_threads(), frames=len(t1),
                        warmup=warmup, num_frames=n, stage1_ms=round(s1, 2), stage2_ms=round(s2, 2),
@@ -180,6 +189,7 @@ def measure_speed(model, frames: Sequence[Frame], cfg: Config, device: torch.dev
                        stage1_fps=round(MS / s1, 2), stage2_fps=round(MS / s2, 2), stage1_params=_count(model.stage1),
                        stage2_params=_count(model.stage2),
                        tracks_per_frame=round(statistics.fmean(tracks), 2) if tracks else 0.0, weights=weights,
+                       parts_ms={k: round(statistics.median(v), 2) for k, v in parts.items()},
                        per_frame={"stage1_ms": t1, "stage2_ms": t2, "naive_ms": tn})
 
 
@@ -193,6 +203,13 @@ def format_speed_table(results: Sequence[SpeedResult]) -> str:
                     f"{r.stage1_ms:.1f} ({r.stage1_fps:.1f}) | {r.stage2_ms:.1f} ({r.stage2_fps:.1f}) | "
                     f"{r.overhead_ratio:.3f}x | {r.naive_ms:.1f} | {r.naive_over_stage2:.2f}x | "
                     f"{r.stage1_params / 1e6:.2f} M / {r.stage2_params / 1e6:.2f} M |")
+    names = list(dict.fromkeys(k for r in results for k in r.parts_ms))
+    if names:
+        rows += ["", "Parts of the streaming step, ms (medians; their sum is near the step's median):", "",
+                 "| preset | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 1)]
+        for r in results:
+            rows.append(f"| {r.preset} | " + " | ".join(f"{r.parts_ms[k]:.2f}" if k in r.parts_ms else "" for k in names)
+                        + " |")
     return "\n".join(rows)
 
 

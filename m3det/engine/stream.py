@@ -32,6 +32,7 @@ from m3det.data.pipeline import Pipeline, collate
 from m3det.engine.amp import autocast_context
 from m3det.engine.evaluate import to_frame_boxes
 from m3det.engine.frames import SkipLog
+from m3det.engine.timing import NO_TIMER, PartTimer
 from m3det.errors import DataError
 from m3det.geometry.bev import fg_grid
 from m3det.models.anchor_head import HeadPredictions
@@ -216,31 +217,41 @@ class M3Detector(nn.Module):
         return out
 
     @torch.no_grad()
-    def step_outputs(self, frame: Frame) -> tuple[Detections, Batch, BaselineOutput]:
+    def step_outputs(self, frame: Frame, timer: PartTimer | None = None) -> tuple[Detections, Batch, BaselineOutput]:
         """:meth:`step` in the model's current mode (eval for inference), also returning the frame's pipeline batch
-        and its stage-1 output."""
+        and its stage-1 output. ``timer`` (``m3det bench speed``) times the step's parts."""
         if self._stream is None:
             self.reset()
         st = self._stream
-        frame = self._with_image(frame)
-        batch = collate([st.pipeline(frame.replace(labels=None))]).to(self.device)  # DataError: nothing changed
-        output = self.stage1(batch, decode=True)  # the frame's one stage-1 call
-        if st.tracker.begins_clip(frame):
-            st.bank.reset()
-        tracks = st.tracker.step(frame, output.detections)
-        encoder = self.stage2.radar_encoder  # its pillar map of a frame is computed once, as the frame enters
-        radar_map = None if encoder is None else encoder.frame_map(batch.points, tuple(batch.point_features))
-        st.bank.push(BankFrame.from_batch(batch, output, tracks, radar_map=radar_map))
-        n = self.cfg.model.stage2.num_frames
-        traj = assemble_trajectories(st.bank, self.cfg.tracking, n)
-        crops = self.stage2.crop(traj, st.bank.global_maps(), st.bank.local_maps())
-        if self.cfg.model.stage2.control_shuffle_history:  # control (c): see m3det.engine.stage2_data
-            from m3det.engine.stage2_data import shuffle_generator, shuffle_history
+        t = timer or NO_TIMER
+        with t("pipeline"):
+            frame = self._with_image(frame)
+            batch = collate([st.pipeline(frame.replace(labels=None))]).to(self.device)  # DataError: nothing changed
+        with t("stage 1"):
+            output = self.stage1(batch, decode=False)  # the frame's one stage-1 call
+        with t("stage-1 NMS (tracker threshold)"):
+            output = replace(output, detections=self.stage1.head.detect(output.predictions))
+        with t("tracker"):
+            if st.tracker.begins_clip(frame):
+                st.bank.reset()
+            tracks = st.tracker.step(frame, output.detections)
+        with t("memory bank"):
+            encoder = self.stage2.radar_encoder  # its pillar map of a frame is computed once, as the frame enters
+            radar_map = None if encoder is None else encoder.frame_map(batch.points, tuple(batch.point_features))
+            st.bank.push(BankFrame.from_batch(batch, output, tracks, radar_map=radar_map))
+        with t("trajectories and crops"):
+            traj = assemble_trajectories(st.bank, self.cfg.tracking, self.cfg.model.stage2.num_frames)
+            crops = self.stage2.crop(traj, st.bank.global_maps(), st.bank.local_maps())
+            if self.cfg.model.stage2.control_shuffle_history:  # control (c): see m3det.engine.stage2_data
+                from m3det.engine.stage2_data import shuffle_generator, shuffle_history
 
-            traj, crops = shuffle_history(traj, crops, shuffle_generator(self.cfg.training.seed, frame.frame_id))
-        base = output.predictions if self.shares_head() else None
-        pred = self.stage2(output.global_bev, traj, crops, base=base, pillar_map=st.bank.radar_maps())
-        return self.stage2.detect(pred), batch, output
+                traj, crops = shuffle_history(traj, crops, shuffle_generator(self.cfg.training.seed, frame.frame_id))
+        with t("stage 2"):
+            base = output.predictions if self.shares_head() else None
+            pred = self.stage2(output.global_bev, traj, crops, base=base, pillar_map=st.bank.radar_maps())
+        with t("stage-2 NMS"):
+            dets = self.stage2.detect(pred)
+        return dets, batch, output
 
     def shares_head(self) -> bool:
         """Whether stage 2's head holds stage 1's weights (``train_head: false``), so stage 1's raw predictions

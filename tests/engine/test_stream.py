@@ -176,6 +176,10 @@ def test_bench_speed_with_a_checkpoint_uses_its_embedded_config(world, tmp_path)
                  "--warmup", "1", "--no-progress", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
     assert res["preset"] == "tiny" and res["weights"] == "checkpoint" and res["frames"] == 2
+    # the step's parts, each timed (no figure asserted: timings are measured, not tested)
+    assert list(res["parts_ms"]) == ["pipeline", "stage 1", "stage-1 NMS (tracker threshold)", "tracker",
+                                     "memory bank", "trajectories and crops", "stage 2", "stage-2 NMS"]
+    assert all(v > 0 for v in res["parts_ms"].values())
 
 
 def test_tracks_scope_with_the_frozen_head_reruns_the_head_only_near_the_tracks(world, monkeypatch):
