@@ -62,15 +62,26 @@ class RadarAwareEncoder(nn.Module):
             raise ValueError(f"history radar columns {radar.point_features} differ from data.used_features "
                              f"{self.used_features}")
         frames = radar.batch_size * radar.num_slots
-        canvas = self.pillars(radar.points[:, self.columns], radar.point_frame, frames)
+        points = radar.points[:, self.columns]
+        if self.training:  # one pass: the pillar net's BN takes its statistics over the batch's points
+            canvas = self.pillars(points, radar.point_frame, frames)
+        else:
+            # frame by frame, as streaming encodes each frame alone when it enters the memory bank (frame_map):
+            # the same bits either way (a batched matmul may round a row differently)
+            canvas = torch.zeros(frames, self.pillars.out_channels, *self.grid.shape, dtype=points.dtype,
+                                 device=points.device)
+            for f in torch.unique(radar.point_frame).tolist():
+                mine = radar.point_frame == f
+                canvas[f] = self.pillars(points[mine], torch.zeros_like(radar.point_frame[mine]), 1)[0]
         return canvas.view(radar.batch_size, radar.num_slots, *canvas.shape[1:])
 
     def frame_map(self, points: torch.Tensor, point_features: tuple[str, ...]) -> torch.Tensor:
         """``[C_r, H, W]`` the pillar map of one frame's ``[P, F]`` points: what :meth:`pillar_map` gives that
         frame's slot. Streaming computes it once, when the frame enters the memory bank (weights are frozen)."""
-        radar = HistoryRadar(points=points, point_frame=torch.zeros(len(points), dtype=torch.int64, device=points.device),
-                             batch_size=1, num_slots=1, point_features=tuple(point_features))
-        return self.pillar_map(radar)[0, 0]
+        if tuple(point_features) != self.used_features:
+            raise ValueError(f"radar columns {tuple(point_features)} differ from data.used_features {self.used_features}")
+        return self.pillars(points[:, self.columns], torch.zeros(len(points), dtype=torch.int64, device=points.device),
+                            1)[0]
 
     def at_cells(self, pillar_map: torch.Tensor, batch: torch.Tensor, slot: torch.Tensor,
                  index: torch.Tensor) -> torch.Tensor:

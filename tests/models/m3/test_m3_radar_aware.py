@@ -77,11 +77,18 @@ def test_config_errors_name_stage2_keys():
 
 
 def test_frame_map_is_the_frames_slot_of_the_pillar_map():
-    """Streaming computes each frame's pillar map once (frame_map); it is that frame's slot of the map of all."""
+    """Streaming computes each frame's pillar map once (frame_map); in eval it is that frame's slot of the map of
+    all, bit for bit (the cache's training samples and streaming give the same numbers); training encodes the
+    batch at once (BN's batch statistics), the same values up to rounding."""
     enc = encoder()
-    radar = history(seed=2, B=1, S=3)
+    radar = history(seed=2, B=1, S=3, P=3000)
     together = enc.pillar_map(radar)  # [1, 3, C_r, H, W]
     for slot in range(3):
         alone = enc.frame_map(radar.points[radar.point_frame == slot], USED)
-        torch.testing.assert_close(alone, together[0, slot])
+        assert torch.equal(alone, together[0, slot])
         assert alone.abs().sum() > 0
+    enc.train()
+    for m in enc.modules():  # batch statistics aside, the one-pass path computes the same map
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.eval()
+    torch.testing.assert_close(enc.pillar_map(radar), together)
