@@ -100,7 +100,6 @@ class AnchorHead(nn.Module):
                                flat(self.conv_box(feature), CODE_SIZE),
                                flat(self.conv_dir(feature), self.cfg.num_dir_bins))
 
-    # ------------------------------------------------------------------------------------------ loss
     def at_cells(self, value: torch.Tensor, target: torch.Tensor, base: HeadPredictions) -> HeadPredictions:
         """``base`` with the anchors of the flat cells ``target [Q]`` (``(b * H + row) * W + col``, distinct)
         replaced by this head on the features ``value [Q, C]`` there: :meth:`forward` of a map that differs from
@@ -115,6 +114,7 @@ class AnchorHead(nn.Module):
         return HeadPredictions(put(self.conv_cls, base.cls_logits), put(self.conv_box, base.box_deltas),
                                put(self.conv_dir, base.dir_logits))
 
+    # ------------------------------------------------------------------------------------------ loss
     def loss(self, pred: HeadPredictions, gt_boxes: torch.Tensor, gt_labels: torch.Tensor,
              gt_valid: torch.Tensor) -> DetectionLosses:
         """Losses of a batch with ``[B, M, 7]`` boxes, ``[B, M]`` class ids and ``[B, M]`` validity."""
