@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from m3det.models.grid import BEVGrid
+from m3det.models.m3.crop import gather_cells, gather_patches
 from m3det.models.norm import BN_EPS, BN_MOMENTUM
 from m3det.structures import TrajectoryBatch
 
@@ -252,8 +253,9 @@ def sparse_conv(feats: torch.Tensor, cell: torch.Tensor, weight: torch.Tensor, s
 
 def cells_of(x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """``[Q, C]`` the values of a ``[B, C, H, W]`` map at the flat cells ``target`` (``(b * H + row) * W + col``)."""
-    B, C, H, W = x.shape
-    return x.reshape(B, C, H * W)[target // (H * W), :, target % (H * W)]
+    _, _, H, W = x.shape
+    return gather_cells(x[:, None], target // (H * W), torch.zeros_like(target),
+                        torch.stack([(target // W) % H, target % W], -1))
 
 
 def scatter_cells(x: torch.Tensor, target: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
@@ -268,14 +270,9 @@ def conv_at(x: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torc
     """A zero-padded, stride-1 cross-correlation of the ``[B, C_in, H, W]`` map ``x`` evaluated only at the flat
     output cells ``target [Q]`` (``(b * H + row) * W + col``): ``[Q, C_out]``, equal to
     ``F.conv2d(x, weight, padding=k // 2)`` there up to float rounding (``weight``: ``[C_out, C_in, k, k]``, k odd).
-    Reads the ``k x k`` taps in place (no padded or permuted copy of the map)."""
-    B, C, H, W = x.shape
-    k = weight.shape[-1]
-    offs = torch.arange(k, device=target.device) - k // 2
-    b, row, col = target // (H * W), (target // W) % H, target % W
-    rows = row[:, None, None] + offs[None, :, None]  # output (r, c) reads input (r + i - k // 2, c + j - k // 2)
-    cols = col[:, None, None] + offs[None, None, :]
-    inside = ((rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)).to(x.dtype)  # [Q, k, k]
-    pos = rows.clamp(0, H - 1) * W + cols.clamp(0, W - 1)
-    taps = x.reshape(B, C, H * W)[b[:, None, None], :, pos] * inside[..., None]  # [Q, k, k, C]
-    return torch.einsum("qijc,ocij->qo", taps, weight)
+    Reads the ``k x k`` taps in place (crop.py's patch gather; no padded copy of the map)."""
+    _, _, H, W = x.shape
+    half = weight.shape[-1] // 2
+    patch = gather_patches(x[:, None], target // (H * W), torch.zeros_like(target), (target // W) % H - half,
+                           target % W - half, weight.shape[-1])  # [Q, C_in, k, k]
+    return torch.einsum("qcij,ocij->qo", patch, weight)
