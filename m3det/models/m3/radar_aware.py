@@ -62,17 +62,14 @@ class RadarAwareEncoder(nn.Module):
             raise ValueError(f"history radar columns {radar.point_features} differ from data.used_features "
                              f"{self.used_features}")
         frames = radar.batch_size * radar.num_slots
-        points = radar.points[:, self.columns]
         if self.training:  # one pass: the pillar net's BN takes its statistics over the batch's points
-            canvas = self.pillars(points, radar.point_frame, frames)
+            canvas = self.pillars(radar.points[:, self.columns], radar.point_frame, frames)
         else:
-            # frame by frame, as streaming encodes each frame alone when it enters the memory bank (frame_map):
+            # frame by frame through frame_map, as streaming encodes each frame when it enters the memory bank:
             # the same bits either way (a batched matmul may round a row differently)
-            canvas = torch.zeros(frames, self.pillars.out_channels, *self.grid.shape, dtype=points.dtype,
-                                 device=points.device)
+            canvas = radar.points.new_zeros(frames, self.pillars.out_channels, *self.grid.shape)
             for f in torch.unique(radar.point_frame).tolist():
-                mine = radar.point_frame == f
-                canvas[f] = self.pillars(points[mine], torch.zeros_like(radar.point_frame[mine]), 1)[0]
+                canvas[f] = self.frame_map(radar.points[radar.point_frame == f], radar.point_features)
         return canvas.view(radar.batch_size, radar.num_slots, *canvas.shape[1:])
 
     def frame_map(self, points: torch.Tensor, point_features: tuple[str, ...]) -> torch.Tensor:
