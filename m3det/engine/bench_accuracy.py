@@ -56,10 +56,25 @@ def load_accuracy_config(path: str | Path | None, overrides: list[str] | None = 
         raise ConfigError(f"{p}: cannot read the benchmark config ({exc.__class__.__name__})") from None
     raw = _deep_merge(raw, parse_overrides(overrides))
     try:
-        return AccuracyConfig.model_validate(raw)
+        acc = AccuracyConfig.model_validate(raw)
     except ValidationError as err:
         first = err.errors()[0]
         raise ConfigError(f"{p}: {'.'.join(str(x) for x in first['loc'])}: {first['msg']}") from None
+    _check_runs(acc, p)
+    return acc
+
+
+def _check_runs(acc: AccuracyConfig, path: Path) -> None:
+    """Every run's detector config (preset + overrides + detector) validates now, not hours in."""
+    from m3det.config import load as load_config
+
+    layouts = [("vod", acc.vod)] + ([("tj4d", acc.tj4d)] if acc.tj4d is not None else [])
+    for name, run in layouts:
+        for det in run.detectors:
+            try:
+                load_config(run.preset, [*run.overrides, f"model.detector={det}"])
+            except ConfigError as exc:
+                raise ConfigError(f"{path}: {name} (detector {det}): {exc}") from None
 
 
 def _data(root: Path, synth: dict, seed: int = 0) -> Path:

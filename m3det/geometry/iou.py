@@ -226,8 +226,8 @@ def _pair_hull_area(pts: Tensor) -> Tensor:
     def at(x: Tensor, idx: Tensor) -> Tensor:
         return x.gather(1, idx[..., None].expand(-1, -1, 2))
 
+    prev, nxt = _cyclic_neighbours(alive)
     for _ in range(K):
-        prev, nxt = _cyclic_neighbours(alive)
         turn = _cross(ring - at(ring, prev), at(ring, nxt) - ring)
         not_left = alive & (turn <= 0)
         # Not two neighbours in one pass: of two near-duplicate corners rounding may make both turns non-left,
@@ -236,7 +236,9 @@ def _pair_hull_area(pts: Tensor) -> Tensor:
         if not bool(drop.any()):
             break
         alive = alive & ~drop
-    _, nxt = _cyclic_neighbours(alive)
+        # unlink the dropped slots: their neighbours stay (never two neighbours), so one hop skips each
+        prev, nxt = (torch.where(drop.gather(1, prev), prev.gather(1, prev), prev),
+                     torch.where(drop.gather(1, nxt), nxt.gather(1, nxt), nxt))
     ring = at(rel, order)
     terms = _cross(ring, at(ring, nxt))
     return 0.5 * torch.where(alive, terms, torch.zeros_like(terms)).sum(1)

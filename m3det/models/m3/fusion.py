@@ -177,14 +177,20 @@ class TemporalFusion(nn.Module):
             # no cell changes; the zero term keeps every parameter in the graph (DDP reduces all of them each step)
             zero = sum(p.sum() for p in self.parameters()) * 0.0
             return cell, current.new_zeros(0, current.shape[1]) + zero.to(current.dtype)
-        feats = torch.cat([v[track] for v in temporal], dim=1).to(current.dtype)  # [P, C_t]
-        target, value = sparse_conv(feats, cell, weight[:, :c_t].to(current.dtype), self.grid.shape, current.shape[0])
+        target, value = self._temporal_share(temporal, cell, track, weight[:, :c_t], current)
         value = value + conv_at(current, target, weight[:, c_t:].to(current.dtype))  # [Q, C]
         # BN over the Q touched cells (at least 4: a written cell and its in-grid neighbours)
         value = F.batch_norm(value, bn.running_mean, bn.running_var, bn.weight, bn.bias, self.training,
                              bn.momentum, bn.eps).to(current.dtype)
         here = cells_of(current, target)
         return target, torch.relu(here + value if self.residual else value)
+
+    def _temporal_share(self, temporal: list[torch.Tensor], cell: torch.Tensor, track: torch.Tensor,
+                        weight: torch.Tensor, current: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The convolution's share of the reprojected canvases: ``(target [Q], value [Q, C])``, zero elsewhere.
+        The canvases hold track ``track[p]``'s ``[R, C_t]`` features at ``cell[p]``."""
+        feats = torch.cat(temporal, dim=1).to(current.dtype)  # [R, C_t]
+        return sparse_conv(feats, cell, weight.to(current.dtype), self.grid.shape, current.shape[0], rows=track)
 
     def _conv_bn_sparse(self, current: torch.Tensor, temporal: list[torch.Tensor], traj: TrajectoryBatch
                         ) -> torch.Tensor:
@@ -205,8 +211,7 @@ class TemporalFusion(nn.Module):
         cell, track = reprojection_cells(traj, self.grid, current.shape[0], self.footprint)
         if len(cell) == 0 or c_t == 0:
             return out
-        feats = torch.cat([v[track] for v in temporal], dim=1).to(out.dtype)  # [P, C_t]
-        target, value = sparse_conv(feats, cell, weight[:, :c_t].to(out.dtype), self.grid.shape, current.shape[0])
+        target, value = self._temporal_share(temporal, cell, track, weight[:, :c_t], out)
         flat = out.view(out.shape[0], out.shape[1], -1)  # [B, C, H * W]
         hw = self.grid.shape[0] * self.grid.shape[1]
         b, pos = target // hw, target % hw
@@ -215,39 +220,49 @@ class TemporalFusion(nn.Module):
 
 
 def sparse_conv(feats: torch.Tensor, cell: torch.Tensor, weight: torch.Tensor, shape: tuple[int, int],
-                batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+                batch_size: int, rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """A zero-padded, stride-1 cross-correlation of a map that is zero except at a few cells, at the output
     cells it reaches.
 
     Args:
-        feats: ``[P, C_in]`` the input's values at ``cell`` (distinct flat indexes ``(b * H + row) * W + col``).
+        feats: ``[N, C_in]`` the input's values: cell ``cell[p]`` (distinct flat indexes
+            ``(b * H + row) * W + col``, ``[P]``) holds ``feats[rows[p]]``.
+        rows: ``[P]`` int64 (default: ``arange(P)``, N = P). Cells that share a row (a track's footprint) share
+            its products.
         weight: ``[C_out, C_in, k, k]`` with k odd (``torch.nn.functional.conv2d``'s layout and padding k // 2).
         shape: (H, W).
     Returns:
         ``(target [Q], value [Q, C_out])``: the distinct flat output cells within the kernel's reach of ``cell``
         (ascending) and the convolution there; it is zero at every other cell.
+
+    Each row of ``feats`` is multiplied by the k * k taps once (``[N, k * k, C_out]``) and every output cell sums
+    the products of the taps that reach it, in tap order (deterministic): N * k * k products instead of the
+    Q * k * k mostly zero input vectors a gather of the output cells' patches would multiply (Q is up to k * k
+    times P).
     """
     H, W = shape
     k = weight.shape[-1]
     half = k // 2
     device = cell.device
+    c_out, c_in = weight.shape[:2]
     b, row, col = cell // (H * W), (cell // W) % H, cell % W
     offs = torch.arange(-half, half + 1, device=device)
     o_row = (row[:, None, None] + offs[None, :, None]).expand(-1, k, k)
     o_col = (col[:, None, None] + offs[None, None, :]).expand(-1, k, k)
     inside = (o_row >= 0) & (o_row < H) & (o_col >= 0) & (o_col < W)
     target = torch.unique(((b[:, None, None] * H + o_row) * W + o_col)[inside])  # [Q]
-    # which input row (or the zero row P) each output cell reads at each kernel tap
-    lookup = torch.full((batch_size * H * W,), len(cell), dtype=torch.int64, device=device)
-    lookup[cell] = torch.arange(len(cell), device=device)
+    # which row of feats (or the zero row N) each output cell reads at each kernel tap
+    lookup = torch.full((batch_size * H * W,), len(feats), dtype=torch.int64, device=device)
+    lookup[cell] = torch.arange(len(cell), device=device) if rows is None else rows
     tb, t_row, t_col = target // (H * W), (target // W) % H, target % W
     i_row = t_row[:, None, None] + offs[None, :, None]  # output (r, c) reads input (r + i - half, c + j - half)
     i_col = t_col[:, None, None] + offs[None, None, :]
     ok = (i_row >= 0) & (i_row < H) & (i_col >= 0) & (i_col < W)
     src = lookup[((tb[:, None, None] * H + i_row.clamp(0, H - 1)) * W + i_col.clamp(0, W - 1))]
-    src = torch.where(ok, src, torch.full_like(src, len(cell)))  # [Q, k, k]
-    padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])])
-    value = torch.einsum("qijc,ocij->qo", padded[src], weight)
+    src = torch.where(ok, src, torch.full_like(src, len(feats))).flatten(1)  # [Q, k * k]
+    taps = (feats @ weight.permute(1, 2, 3, 0).reshape(c_in, k * k * c_out)).view(len(feats), k * k, c_out)
+    taps = torch.cat([taps, taps.new_zeros(1, k * k, c_out)])  # [N + 1, k * k, C_out]
+    value = taps[src, torch.arange(k * k, device=device)].sum(1)  # [Q, C_out]
     return target, value
 
 

@@ -9,7 +9,7 @@ from shapely import affinity
 from shapely.geometry import Point, box as shapely_box
 
 from m3det.models.grid import BEVGrid
-from m3det.models.m3.fusion import TemporalFusion, conv_at, footprint_cells, reproject
+from m3det.models.m3.fusion import TemporalFusion, conv_at, footprint_cells, reproject, sparse_conv
 from m3det.structures import TrajectoryBatch
 
 GRID = BEVGrid.from_range([0.0, 0.0, -3.0, 10.0, 10.0, 2.0], [1.0, 1.0])  # 10 x 10 cells of 1 m
@@ -279,3 +279,26 @@ def test_conv_at_equals_conv2d_at_the_cells(k):
     target = torch.tensor([0, 6, 20, 41, 42, 48, 83])  # corners and edges of both samples
     want = torch.nn.functional.conv2d(x, weight, padding=k // 2).permute(0, 2, 3, 1).reshape(-1, 4)[target]
     torch.testing.assert_close(conv_at(x, target, weight), want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+@pytest.mark.parametrize("k", [1, 3, 5])
+def test_sparse_conv_equals_conv2d_of_the_sparse_map(k, shared):
+    """The convolution of a map that is zero except at a few cells (corners, edges, neighbours, both samples):
+    the reached cells are exactly those where F.conv2d can be non-zero, with its values there; ``shared``: cells
+    read their values from fewer rows (a track's footprint)."""
+    torch.manual_seed(6)
+    B, C_in, C_out, H, W = 2, 3, 4, 6, 7
+    cell = torch.tensor([0, 6, 8, 9, 20, 41, 42, 47, 83])  # distinct flat (b * H + row) * W + col
+    rows = torch.tensor([2, 0, 1, 1, 3, 0, 2, 2, 3]) if shared else None
+    feats, weight = torch.randn(4 if shared else len(cell), C_in), torch.randn(C_out, C_in, k, k)
+    dense = torch.zeros(B * H * W, C_in)
+    dense[cell] = feats[rows] if shared else feats
+    x = dense.view(B, H, W, C_in).permute(0, 3, 1, 2)
+    full = torch.nn.functional.conv2d(x, weight, padding=k // 2).permute(0, 2, 3, 1).reshape(-1, C_out)
+    reach = torch.nn.functional.conv2d((x != 0).any(1, keepdim=True).float(), torch.ones(1, 1, k, k),
+                                       padding=k // 2).flatten() > 0
+    target, value = sparse_conv(feats, cell, weight, (H, W), B, rows=rows)
+    assert torch.equal(target, torch.nonzero(reach).squeeze(1))
+    torch.testing.assert_close(value, full[target], rtol=1e-5, atol=1e-5)
+    assert torch.count_nonzero(full[~reach]) == 0

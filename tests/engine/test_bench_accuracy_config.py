@@ -1,0 +1,28 @@
+"""configs/bench_accuracy.yaml: the shipped benchmark validates, and a bad run config is refused before any work."""
+
+import pytest
+
+from m3det.config import load as load_config
+from m3det.engine.bench_accuracy import load_accuracy_config
+from m3det.errors import ConfigError
+
+
+def test_shipped_benchmark_runs_validate():
+    acc = load_accuracy_config(None)
+    assert acc.seeds >= 3  # the controls rule needs at least 3 seeds
+    assert set(acc.vod.detectors) == {"camera_radar", "radar_only"}
+    cfg = load_config(acc.vod.preset, acc.vod.overrides)
+    # the recipe BENCHMARKS documents, read back through the config system
+    assert (cfg.tracking.birth_score_threshold, cfg.tracking.max_age) == (0.1, 4)
+    assert cfg.model.stage2.fusion_scope == "tracks" and cfg.model.stage2.train_head
+    assert (cfg.training.epochs, cfg.training.stage2_epochs) == (6, 3)
+
+
+def test_bad_override_is_refused_at_load(tmp_path):
+    with pytest.raises(ConfigError, match=r"vod \(detector camera_radar\).*tracking\.max_age"):
+        load_accuracy_config(None, ["vod.overrides=[tracking.max_age=-1]"])
+
+
+def test_unknown_detector_is_refused_at_load():
+    with pytest.raises(ConfigError, match="detector lidar"):
+        load_accuracy_config(None, ["vod.detectors=[lidar]"])
