@@ -2,12 +2,19 @@
 # VoD layout: each stage-1 detector, then the stage-2 controls table of configs/ablations.yaml (stage 1, (a) stage 1
 # trained on, (b) n = 1, (c) shuffled history, stage 2) over `seeds` seeds, mean +- std. TJ4D layout: stage 1 and
 # stage 2 on synthetic TJ4DRadSet-layout data, scored with the TJ4D protocol (the paper's Table III layout).
-seeds: 3
+seeds: 5
 vod:
   preset: synthetic
   synth: {clips: 12, frames: 80}
   detectors: [camera_radar, radar_only]
-  overrides: [training.num_threads=1]
+  overrides:                         # the recipe of docs/BENCHMARKS.md "Stage 2 vs stage 1", session 5
+    - training.num_threads=1
+    - training.epochs=6                # stage 1: 6 epochs, validated every 2, its best.pt builds the cache
+    - training.val_every=2
+    - training.stage2_epochs=3         # stage 2 and control (a): 3 epochs
+    - tracking.birth_score_threshold=0.1
+    - tracking.max_age=4
+    - model.stage2.fusion_scope=tracks
 tj4d:
   preset: tj4d
   # TJ4DRadSet's protocol has no pixel-height filter, so the small 640 x 400 PNG suffices (PNGs decode in full)

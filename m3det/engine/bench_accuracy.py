@@ -65,16 +65,20 @@ def load_accuracy_config(path: str | Path | None, overrides: list[str] | None = 
 
 
 def _check_runs(acc: AccuracyConfig, path: Path) -> None:
-    """Every run's detector config (preset + overrides + detector) validates now, not hours in."""
+    """The detector config of each layout's runs (preset + ``overrides``, + ``model.detector`` for each VoD detector,
+    as :func:`run_accuracy` builds them) validates now, not hours in. The ablation tables' own per-row overrides are
+    checked when their rows start."""
     from m3det.config import load as load_config
 
-    layouts = [("vod", acc.vod)] + ([("tj4d", acc.tj4d)] if acc.tj4d is not None else [])
-    for name, run in layouts:
-        for det in run.detectors:
-            try:
-                load_config(run.preset, [*run.overrides, f"model.detector={det}"])
-            except ConfigError as exc:
-                raise ConfigError(f"{path}: {name} (detector {det}): {exc}") from None
+    runs = [("vod", acc.vod.preset, [*acc.vod.overrides, f"model.detector={det}"], f" with model.detector={det}")
+            for det in acc.vod.detectors]
+    if acc.tj4d is not None:
+        runs.append(("tj4d", acc.tj4d.preset, list(acc.tj4d.overrides), ""))
+    for name, preset, overrides, what in runs:
+        try:
+            load_config(preset, overrides)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {name}.overrides{what}: {exc}") from None
 
 
 def _data(root: Path, synth: dict, seed: int = 0) -> Path:

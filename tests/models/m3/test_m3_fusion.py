@@ -302,3 +302,22 @@ def test_sparse_conv_equals_conv2d_of_the_sparse_map(k, shared):
     assert torch.equal(target, torch.nonzero(reach).squeeze(1))
     torch.testing.assert_close(value, full[target], rtol=1e-5, atol=1e-5)
     assert torch.count_nonzero(full[~reach]) == 0
+
+
+def test_sparse_conv_gradients_equal_conv2d():
+    """Training runs through sparse_conv (``fusion_scope: tracks``): its gradients for the features and the weight
+    are the dense convolution's (float64, shared rows as a track's footprint)."""
+    torch.manual_seed(7)
+    B, C_in, C_out, H, W, k = 2, 3, 4, 6, 7, 3
+    cell = torch.tensor([0, 6, 8, 9, 20, 41, 42, 47, 83])
+    rows = torch.tensor([2, 0, 1, 1, 3, 0, 2, 2, 3])
+    feats = torch.randn(4, C_in, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(C_out, C_in, k, k, dtype=torch.float64, requires_grad=True)
+    probe = torch.randn(B * H * W, C_out, dtype=torch.float64)  # a random linear read-out of the output
+    target, value = sparse_conv(feats, cell, weight, (H, W), B, rows=rows)
+    got = torch.autograd.grad((value * probe[target]).sum(), (feats, weight))
+    dense = torch.zeros(B * H * W, C_in, dtype=torch.float64).index_put((cell,), feats[rows])
+    full = torch.nn.functional.conv2d(dense.view(B, H, W, C_in).permute(0, 3, 1, 2), weight, padding=k // 2)
+    want = torch.autograd.grad((full.permute(0, 2, 3, 1).reshape(-1, C_out) * probe).sum(), (feats, weight))
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=1e-10, atol=1e-12)
