@@ -281,24 +281,35 @@ def test_conv_at_equals_conv2d_at_the_cells(k):
     torch.testing.assert_close(conv_at(x, target, weight), want, rtol=1e-5, atol=1e-5)
 
 
+SPARSE_B, SPARSE_H, SPARSE_W = 2, 6, 7
+SPARSE_CELLS = torch.tensor([0, 6, 8, 9, 20, 41, 42, 47, 83])  # distinct flat (b * H + row) * W + col: corners,
+SPARSE_ROWS = torch.tensor([2, 0, 1, 1, 3, 0, 2, 2, 3])         # edges, neighbours, both samples; 4 shared rows
+
+
+def _conv2d_of_sparse(values: torch.Tensor, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The dense reference: F.conv2d of the map holding ``values [P, C_in]`` at SPARSE_CELLS (zeros elsewhere),
+    flat ``[B * H * W, C_out]``, and the sparse map itself ``[B, C_in, H, W]``."""
+    B, H, W, k = SPARSE_B, SPARSE_H, SPARSE_W, weight.shape[-1]
+    dense = values.new_zeros(B * H * W, values.shape[1]).index_put((SPARSE_CELLS,), values)
+    x = dense.view(B, H, W, -1).permute(0, 3, 1, 2)
+    full = torch.nn.functional.conv2d(x, weight, padding=k // 2)
+    return full.permute(0, 2, 3, 1).reshape(-1, weight.shape[0]), x
+
+
 @pytest.mark.parametrize("shared", [False, True])
 @pytest.mark.parametrize("k", [1, 3, 5])
 def test_sparse_conv_equals_conv2d_of_the_sparse_map(k, shared):
-    """The convolution of a map that is zero except at a few cells (corners, edges, neighbours, both samples):
-    the reached cells are exactly those where F.conv2d can be non-zero, with its values there; ``shared``: cells
-    read their values from fewer rows (a track's footprint)."""
+    """The convolution of a map that is zero except at a few cells: the reached cells are exactly those where
+    F.conv2d can be non-zero, with its values there; ``shared``: cells read their values from fewer rows (a
+    track's footprint)."""
     torch.manual_seed(6)
-    B, C_in, C_out, H, W = 2, 3, 4, 6, 7
-    cell = torch.tensor([0, 6, 8, 9, 20, 41, 42, 47, 83])  # distinct flat (b * H + row) * W + col
-    rows = torch.tensor([2, 0, 1, 1, 3, 0, 2, 2, 3]) if shared else None
-    feats, weight = torch.randn(4 if shared else len(cell), C_in), torch.randn(C_out, C_in, k, k)
-    dense = torch.zeros(B * H * W, C_in)
-    dense[cell] = feats[rows] if shared else feats
-    x = dense.view(B, H, W, C_in).permute(0, 3, 1, 2)
-    full = torch.nn.functional.conv2d(x, weight, padding=k // 2).permute(0, 2, 3, 1).reshape(-1, C_out)
+    C_in, C_out = 3, 4
+    rows = SPARSE_ROWS if shared else None
+    feats, weight = torch.randn(4 if shared else len(SPARSE_CELLS), C_in), torch.randn(C_out, C_in, k, k)
+    full, x = _conv2d_of_sparse(feats[rows] if shared else feats, weight)
     reach = torch.nn.functional.conv2d((x != 0).any(1, keepdim=True).float(), torch.ones(1, 1, k, k),
                                        padding=k // 2).flatten() > 0
-    target, value = sparse_conv(feats, cell, weight, (H, W), B, rows=rows)
+    target, value = sparse_conv(feats, SPARSE_CELLS, weight, (SPARSE_H, SPARSE_W), SPARSE_B, rows=rows)
     assert torch.equal(target, torch.nonzero(reach).squeeze(1))
     torch.testing.assert_close(value, full[target], rtol=1e-5, atol=1e-5)
     assert torch.count_nonzero(full[~reach]) == 0
@@ -308,16 +319,13 @@ def test_sparse_conv_gradients_equal_conv2d():
     """Training runs through sparse_conv (``fusion_scope: tracks``): its gradients for the features and the weight
     are the dense convolution's (float64, shared rows as a track's footprint)."""
     torch.manual_seed(7)
-    B, C_in, C_out, H, W, k = 2, 3, 4, 6, 7, 3
-    cell = torch.tensor([0, 6, 8, 9, 20, 41, 42, 47, 83])
-    rows = torch.tensor([2, 0, 1, 1, 3, 0, 2, 2, 3])
+    C_in, C_out, k = 3, 4, 3
     feats = torch.randn(4, C_in, dtype=torch.float64, requires_grad=True)
     weight = torch.randn(C_out, C_in, k, k, dtype=torch.float64, requires_grad=True)
-    probe = torch.randn(B * H * W, C_out, dtype=torch.float64)  # a random linear read-out of the output
-    target, value = sparse_conv(feats, cell, weight, (H, W), B, rows=rows)
+    probe = torch.randn(SPARSE_B * SPARSE_H * SPARSE_W, C_out, dtype=torch.float64)  # a random linear read-out
+    target, value = sparse_conv(feats, SPARSE_CELLS, weight, (SPARSE_H, SPARSE_W), SPARSE_B, rows=SPARSE_ROWS)
     got = torch.autograd.grad((value * probe[target]).sum(), (feats, weight))
-    dense = torch.zeros(B * H * W, C_in, dtype=torch.float64).index_put((cell,), feats[rows])
-    full = torch.nn.functional.conv2d(dense.view(B, H, W, C_in).permute(0, 3, 1, 2), weight, padding=k // 2)
-    want = torch.autograd.grad((full.permute(0, 2, 3, 1).reshape(-1, C_out) * probe).sum(), (feats, weight))
+    full, _ = _conv2d_of_sparse(feats[SPARSE_ROWS], weight)
+    want = torch.autograd.grad((full * probe).sum(), (feats, weight))
     for g, w in zip(got, want):
         torch.testing.assert_close(g, w, rtol=1e-10, atol=1e-12)
