@@ -89,15 +89,22 @@ def _circles_meet(dx: Tensor, dy: Tensor, ra: Tensor, rb: Tensor) -> Tensor:
     return dx**2 + dy**2 <= (ra + rb) ** 2
 
 
+def _pair_corners(a: Tensor, b: Tensor, name: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(centres_a, corners_a, centres_b, corners_b) of :func:`_corner_offsets`, computed once when ``b is a``."""
+    centre_a, off_a = _corner_offsets(a, name)
+    centre_b, off_b = (centre_a, off_a) if b is a else _corner_offsets(b, name)
+    return centre_a, off_a, centre_b, off_b
+
+
 def _over_pairs(fn: Callable[[Tensor, Tensor], Tensor], a: Tensor, b: Tensor, ia: Tensor, ib: Tensor,
-                name: str) -> Tensor:
+                name: str, corners: tuple[Tensor, Tensor, Tensor, Tensor] | None = None) -> Tensor:
     """``[P]`` values of ``fn(corners_a, corners_b)`` for the pairs (a[ia], b[ib]), PAIRS_PER_CHUNK at a time.
 
     ``fn`` gets two ``[p, 4, 2]`` CCW corner sets in a frame centred on the first box of each pair, which keeps
     the polygon arithmetic at the precision of the box sizes rather than of their distance from the origin.
+    ``corners``: :func:`_pair_corners` of ``a``, ``b`` when the caller already has them.
     """
-    centre_a, off_a = _corner_offsets(a, name)
-    centre_b, off_b = _corner_offsets(b, name)
+    centre_a, off_a, centre_b, off_b = _pair_corners(a, b, name) if corners is None else corners
     out = []
     for s in range(0, len(ia), PAIRS_PER_CHUNK):
         ja, jb = ia[s:s + PAIRS_PER_CHUNK], ib[s:s + PAIRS_PER_CHUNK]
@@ -195,6 +202,8 @@ def _cyclic_neighbours(alive: Tensor) -> tuple[Tensor, Tensor]:
     """``[P, K]`` index of the previous and of the next alive slot of each slot of ``alive [P, K]``, cyclically."""
     P, K = alive.shape
     pos = torch.arange(K, device=alive.device).expand(P, K)
+    if bool(alive.all()):  # the usual case (no duplicate points): the plain ring
+        return pos.roll(1, 1), pos.roll(-1, 1)
     prefix = torch.where(alive, pos, -1).cummax(1).values  # last alive slot at or before i
     suffix = torch.where(alive, pos, K).flip(1).cummin(1).values.flip(1)  # first alive slot at or after i
     before = torch.cat([prefix.new_full((P, 1), -1), prefix[:, :-1]], 1)
@@ -367,10 +376,12 @@ def giou_3d_aligned(a: Tensor, b: Tensor) -> Tensor:
     xa, ya, la, wa, _ = _bev_params(a, "giou_3d_aligned")
     xb, yb, lb, wb, _ = _bev_params(b, "giou_3d_aligned")
     near = idx[_circles_meet(xa - xb, ya - yb, _circumradius(la, wa), _circumradius(lb, wb))]
+    corners = _pair_corners(a, b, "giou_3d_aligned")
     inter_bev = a.new_zeros(len(a))
     if len(near):
-        inter_bev = inter_bev.index_put((near,), _over_pairs(_pair_intersection, a, b, near, near, "giou_3d_aligned"))
-    hull = _over_pairs(_hull_of_pair, a, b, idx, idx, "giou_3d_aligned")
+        inter_bev = inter_bev.index_put((near,), _over_pairs(_pair_intersection, a, b, near, near,
+                                                             "giou_3d_aligned", corners))
+    hull = _over_pairs(_hull_of_pair, a, b, idx, idx, "giou_3d_aligned", corners)
     return _giou_from_parts(a, b, inter_bev, hull)
 
 
@@ -426,7 +437,8 @@ three discs of the short side's diameter (both ends and the middle) fill an elon
 def _disc_chain_overlap(b: Tensor, ia: Tensor, ib: Tensor) -> Tensor:
     """``[P]`` a lower bound on the intersection area of the boxes ``b[ia]``, ``b[ib]`` (``[N, 5|7]``, float64): the
     largest lens of a disc of the one box's chain (:data:`DISC_CHAIN`) with a disc of the other's. Each disc lies
-    inside its box, so each lens lies inside both."""
+    inside its box, so each lens lies inside both. A box's discs share one radius, so the largest lens is the one
+    of the closest two centres (a lens shrinks as its discs move apart): one lens per pair."""
     x, y, l, w, yaw = _bev_params(b, "rotated_nms")
     radius = 0.5 * torch.minimum(l, w)
     half = 0.5 * (torch.maximum(l, w) - torch.minimum(l, w))
@@ -435,15 +447,44 @@ def _disc_chain_overlap(b: Tensor, ia: Tensor, ib: Tensor) -> Tensor:
     k = torch.tensor(DISC_CHAIN, dtype=b.dtype, device=b.device)
     xa, ya = x[ia, None] + k * ax[ia, None], y[ia, None] + k * ay[ia, None]  # [P, 3] disc centres
     xb, yb = x[ib, None] + k * ax[ib, None], y[ib, None] + k * ay[ib, None]
-    d = torch.hypot(xa[:, :, None] - xb[:, None], ya[:, :, None] - yb[:, None])  # [P, 3, 3]
-    return _inscribed_lens_area(d, radius[ia, None, None], radius[ib, None, None]).flatten(1).amax(1)
+    d2 = (xa[:, :, None] - xb[:, None]) ** 2 + (ya[:, :, None] - yb[:, None]) ** 2  # [P, 3, 3]
+    return _inscribed_lens_area(d2.flatten(1).amin(1).sqrt(), radius[ia], radius[ib])
+
+
+NMS_APART_MARGIN = 1e-3
+"""NMS takes a pair as disjoint without the polygon kernel when a separating axis leaves a gap wider than this
+(metres, float64 from the box parameters): far wider than the kernel's own separation tolerance, so the kernel
+would have returned exactly 0 for it too."""
+
+
+def _slab_bounds(b: Tensor, ia: Tensor, ib: Tensor) -> tuple[Tensor, Tensor]:
+    """From the parameters of the boxes ``b[ia]``, ``b[ib]`` (``[N, 5|7]``) alone, no corners: ``[P]`` the widest
+    gap one of the four edge normals leaves between their projections (> 0: disjoint, the separating-axis test,
+    exact for rectangles) and ``[P]`` an upper bound on their intersection area (the intersection lies in each
+    box's own rectangle of the two projection overlaps onto its axes; the smaller of the two)."""
+    x, y, l, w, yaw = _bev_params(b, "rotated_nms")
+    dx, dy = x[ib] - x[ia], y[ib] - y[ia]
+    ca, sa, cb, sb = torch.cos(yaw[ia]), torch.sin(yaw[ia]), torch.cos(yaw[ib]), torch.sin(yaw[ib])
+    cos_d = (ca * cb + sa * sb).abs()  # |cos| and |sin| of the yaw difference
+    sin_d = (sa * cb - ca * sb).abs()
+    la, wa, lb, wb = 0.5 * l[ia], 0.5 * w[ia], 0.5 * l[ib], 0.5 * w[ib]
+    # per axis: the centre offset along it, the own box's half extent, the other box's projected half extent
+    offset = torch.stack([dx * ca + dy * sa, dy * ca - dx * sa, dx * cb + dy * sb, dy * cb - dx * sb])  # [4, P]
+    own = torch.stack([la, wa, lb, wb])
+    other = torch.stack([lb * cos_d + wb * sin_d, lb * sin_d + wb * cos_d,
+                         la * cos_d + wa * sin_d, la * sin_d + wa * cos_d])
+    gap = (offset.abs() - own - other).amax(0)
+    overlap = (torch.minimum(own, offset.abs() + other) - torch.maximum(-own, offset.abs() - other)).clamp(min=0)
+    return gap, torch.minimum(overlap[0] * overlap[1], overlap[2] * overlap[3])
 
 
 def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
     """``[N, N]`` bool, entry (i, j) for i < j: ``bev_iou(top[i], top[j]) > iou_threshold``; False elsewhere.
 
     Greedy NMS over boxes in score order reads only these entries. A pair is decided without the polygon kernel
-    when it cannot overlap (circumscribed circles apart, or a separating axis) or when discs inscribed in the two
+    when it cannot overlap (circumscribed circles apart, or a separating axis with a gap of more than
+    :data:`NMS_APART_MARGIN`, or an upper bound of the intersection whose IoU is below the threshold by
+    ``NMS_BOUND_MARGIN``, :func:`_slab_bounds`) or when discs inscribed in the two
     boxes already overlap by more than ``iou_threshold + NMS_BOUND_MARGIN`` of their summed areas (IoU is at least
     that, :func:`_disc_chain_overlap`); the rest get :func:`bev_iou`'s own per-pair arithmetic, so the result is
     the same.
@@ -462,6 +503,11 @@ def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
     ia, ib = torch.nonzero(near, as_tuple=True)
     b = top.detach().to(torch.float64)
     area = b[:, 3] * b[:, 4] if b.shape[1] == 7 else b[:, 2] * b[:, 3]
+    # most near pairs of NMS inputs are disjoint or meet at a corner: no IoU above the threshold is possible
+    gap, upper_area = _slab_bounds(b, ia, ib)
+    total = area[ia] + area[ib]
+    maybe = (gap <= NMS_APART_MARGIN) & (upper_area > (iou_threshold - NMS_BOUND_MARGIN) * (total - upper_area))
+    ia, ib = ia[maybe], ib[maybe]
     sure = _disc_chain_overlap(b, ia, ib) > (iou_threshold + NMS_BOUND_MARGIN) * (area[ia] + area[ib])
     over[ia[sure], ib[sure]] = True
     ja, jb = ia[~sure], ib[~sure]

@@ -539,3 +539,40 @@ def test_nms_disc_bound_and_separating_axis_both_decide_pairs(monkeypatch):
     near = torch.triu((x[:, None] - x) ** 2 + (y[:, None] - y) ** 2 <= (reach[:, None] + reach) ** 2, diagonal=1)
     overlapping = torch.triu(iou_module.bev_intersection_area(top, top) > 0, diagonal=1)
     assert by_polygon < overlapping.sum() < near.sum()
+
+
+def test_slab_bounds_hand_cases():
+    """Gap and intersection bound from the parameters: overlapping squares, apart squares, a square in its 45-degree
+    copy (each one's projection overlaps cover the whole square: bound 4, exact octagon 8 (sqrt 2 - 1))."""
+    boxes = torch.tensor([(0, 0, 2, 2, 0), (1, 1, 2, 2, 0), (4, 0, 2, 2, 0), (0, 0, 2, 2, math.pi / 4)], dtype=F64)
+    gap, upper = iou_module._slab_bounds(boxes, torch.tensor([0, 0, 0]), torch.tensor([1, 2, 3]))
+    np.testing.assert_allclose(gap.numpy(), [-1.0, 2.0, -(1 + math.sqrt(2))], atol=1e-12)
+    np.testing.assert_allclose(upper.numpy(), [1.0, 0.0, 4.0], atol=1e-12)
+    assert bev_intersection_area(boxes[:1], boxes[3:]).item() == pytest.approx(8 * (math.sqrt(2) - 1))
+
+
+def test_nms_parameter_bounds_hold_against_the_exact_areas():
+    """On NMS-like clusters: the slab bound is never below the exact intersection, a positive gap means no
+    overlap and a negative one an overlap (the separating-axis theorem), and the disc bound is never above it."""
+    top = _clustered_boxes(40, 8, torch.float64, 1)
+    ia, ib = torch.triu_indices(len(top), len(top), 1)
+    exact = bev_intersection_area(top, top)[ia, ib]
+    gap, upper = iou_module._slab_bounds(top, ia, ib)
+    lower = iou_module._disc_chain_overlap(top, ia, ib)
+    assert bool((upper >= exact - 1e-9).all()) and bool((lower <= exact + 1e-9).all())
+    assert bool((exact[gap > 1e-9] == 0).all()) and bool((exact[gap < -1e-9] > 0).all())
+    touching = exact > 0
+    # the bounds are not vacuous: some overlapping pairs are bounded tightly from both sides
+    assert int(((upper < 1.5 * exact) & touching).sum()) > 10 and int(((lower > 0.5 * exact) & touching).sum()) > 10
+
+
+def test_nms_upper_bound_rules_out_overlapping_pairs():
+    """Some near pairs that do overlap are still decided by the slab bound (their IoU cannot reach 0.01), so the
+    kernel never sees them; the equality test above shows the decision is the kernel's."""
+    top = _clustered_boxes(40, 8, torch.float64, 0)
+    ia, ib = torch.triu_indices(len(top), len(top), 1)
+    exact = bev_intersection_area(top, top)[ia, ib]
+    _, upper = iou_module._slab_bounds(top, ia, ib)
+    total = (top[:, 3] * top[:, 4])[ia] + (top[:, 3] * top[:, 4])[ib]
+    ruled_out = upper <= (0.01 - iou_module.NMS_BOUND_MARGIN) * (total - upper)
+    assert int((ruled_out & (exact > 0)).sum()) > 0

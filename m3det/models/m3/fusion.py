@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from m3det.models.grid import BEVGrid
-from m3det.models.m3.crop import gather_cells, gather_patches
+from m3det.models.m3.crop import conv_patches, gather_cells
 from m3det.models.norm import BN_EPS, BN_MOMENTUM
 from m3det.structures import TrajectoryBatch
 
@@ -276,18 +276,17 @@ def cells_of(x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 def scatter_cells(x: torch.Tensor, target: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
     """A copy of the ``[B, C, H, W]`` map ``x`` with ``[Q, C]`` ``value`` at the distinct flat cells ``target``."""
     B, C, H, W = x.shape
-    out = x.permute(0, 2, 3, 1).reshape(B * H * W, C).clone()
-    out = out.index_copy(0, target, value.to(out.dtype))
-    return out.view(B, H, W, C).permute(0, 3, 1, 2)
+    out = x.clone(memory_format=torch.contiguous_format)
+    out.view(B, C, H * W)[target // (H * W), :, target % (H * W)] = value.to(out.dtype)  # distinct cells
+    return out
 
 
 def conv_at(x: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """A zero-padded, stride-1 cross-correlation of the ``[B, C_in, H, W]`` map ``x`` evaluated only at the flat
     output cells ``target [Q]`` (``(b * H + row) * W + col``): ``[Q, C_out]``, equal to
     ``F.conv2d(x, weight, padding=k // 2)`` there up to float rounding (``weight``: ``[C_out, C_in, k, k]``, k odd).
-    Reads the ``k x k`` taps in place (crop.py's patch gather; no padded copy of the map)."""
+    Reads the ``k x k`` taps in place (crop.py's :func:`conv_patches`; no padded copy of the map)."""
     _, _, H, W = x.shape
     half = weight.shape[-1] // 2
-    patch = gather_patches(x[:, None], target // (H * W), torch.zeros_like(target), (target // W) % H - half,
-                           target % W - half, weight.shape[-1])  # [Q, C_in, k, k]
-    return torch.einsum("qcij,ocij->qo", patch, weight)
+    return conv_patches(x[:, None], target // (H * W), torch.zeros_like(target), (target // W) % H - half,
+                        target % W - half, weight)

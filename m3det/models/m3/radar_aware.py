@@ -15,7 +15,7 @@ from torch import nn
 from m3det.config import RadarAwareConfig, RadarBranchConfig
 from m3det.errors import ConfigError
 from m3det.models.grid import BEVGrid
-from m3det.models.m3.crop import gather_patches
+from m3det.models.m3.crop import conv_patches
 from m3det.models.radar import PillarEncoder
 from m3det.structures import HistoryRadar
 
@@ -87,8 +87,8 @@ class RadarAwareEncoder(nn.Module):
         Equal to :meth:`dense` read at those cells (the convolution's zero padding = zeros outside the map).
         """
         half = self.kernel // 2
-        patch = gather_patches(pillar_map, batch, slot, index[..., 0] - half, index[..., 1] - half, self.kernel)
-        out = torch.einsum("...chw,ochw->...o", patch, self.context.weight) + self.context.bias
+        out = conv_patches(pillar_map, batch, slot, index[..., 0] - half, index[..., 1] - half,
+                           self.context.weight) + self.context.bias
         return torch.relu(out)
 
     def dense(self, radar: HistoryRadar) -> torch.Tensor:

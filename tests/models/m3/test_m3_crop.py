@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from m3det.models.m3.crop import crop_trajectories, gather_cells, gather_patches, window_origin
+from m3det.models.m3.crop import conv_patches, crop_trajectories, gather_cells, gather_patches, window_origin
 
 
 def loop_cell(maps, b, s, r, c):
@@ -66,3 +66,41 @@ def test_crop_trajectories_shapes_and_grid_check(make_trajectories):
     assert bare.cand_global is None and bare.ref_window is None
     with pytest.raises(ValueError, match="not 2x"):
         crop_trajectories(traj, fg, torch.randn(2, 3, 5, 12, 15), crop_expansion=2)
+
+
+def loop_conv(maps, b, s, r0, c0, weight):
+    """The contraction of one query, tap by tap, zeros outside the map."""
+    k = weight.shape[-1]
+    out = torch.zeros(weight.shape[0], dtype=maps.dtype)
+    for i in range(k):
+        for j in range(k):
+            out += weight[:, :, i, j] @ loop_cell(maps, b, s, r0 + i, c0 + j).to(maps.dtype)
+    return out
+
+
+@pytest.mark.parametrize("B, S", [(1, 1), (2, 3)])
+def test_conv_patches_equals_a_tap_by_tap_loop(B, S):
+    """One frame (the index_select fast path) and several (frame by frame, queries out of frame order), queries
+    whose patches leave the map on every side."""
+    g = torch.Generator().manual_seed(B * 10 + S)
+    maps = torch.randn(B, S, 4, 5, 6, generator=g, dtype=torch.float64)
+    weight = torch.randn(3, 4, 3, 3, generator=g, dtype=torch.float64)
+    N = 40
+    b = torch.randint(0, B, (N,), generator=g)
+    s = torch.randint(0, S, (N,), generator=g)
+    r0 = torch.randint(-3, 6, (N,), generator=g)
+    c0 = torch.randint(-3, 7, (N,), generator=g)
+    got = conv_patches(maps, b, s, r0, c0, weight)
+    assert got.shape == (N, 3)
+    expected = torch.stack([loop_conv(maps, *q, weight) for q in zip(b.tolist(), s.tolist(), r0.tolist(), c0.tolist())])
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-12)
+    # broadcast query shapes come back with the channel last
+    assert conv_patches(maps, b.view(4, 10), s.view(4, 10), r0.view(4, 10), c0.view(4, 10), weight).shape == (4, 10, 3)
+
+
+def test_conv_patches_gradients():
+    g = torch.Generator().manual_seed(0)
+    maps = torch.randn(1, 2, 2, 4, 4, generator=g, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(2, 2, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    q = [torch.tensor(v) for v in ([0, 0, 0, 0], [1, 0, 1, 0], [-1, 2, 0, 3], [0, -2, 1, 2])]
+    assert torch.autograd.gradcheck(lambda m, w: conv_patches(m, *q, w), (maps, weight))

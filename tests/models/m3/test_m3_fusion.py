@@ -9,7 +9,7 @@ from shapely import affinity
 from shapely.geometry import Point, box as shapely_box
 
 from m3det.models.grid import BEVGrid
-from m3det.models.m3.fusion import TemporalFusion, conv_at, footprint_cells, reproject, sparse_conv
+from m3det.models.m3.fusion import TemporalFusion, conv_at, footprint_cells, reproject, scatter_cells, sparse_conv
 from m3det.structures import TrajectoryBatch
 
 GRID = BEVGrid.from_range([0.0, 0.0, -3.0, 10.0, 10.0, 2.0], [1.0, 1.0])  # 10 x 10 cells of 1 m
@@ -329,3 +329,21 @@ def test_sparse_conv_gradients_equal_conv2d():
     want = torch.autograd.grad((full * probe).sum(), (feats, weight))
     for g, w in zip(got, want):
         torch.testing.assert_close(g, w, rtol=1e-10, atol=1e-12)
+
+
+def test_scatter_cells_writes_only_the_targets_and_passes_gradients():
+    """A copy of the map with the given vectors at the flat cells (b * H + row) * W + col; the input is untouched
+    and the gradient reaches the map everywhere but at the written cells, and every written vector."""
+    x = torch.randn(2, 3, 4, 5, dtype=torch.float64, requires_grad=True)
+    target = torch.tensor([0, 7, 20 + 19])  # (0, 0, 0), (0, 1, 2), (1, 3, 4)
+    value = torch.randn(3, 3, dtype=torch.float64, requires_grad=True)
+    out = scatter_cells(x, target, value)
+    expected = x.detach().clone()
+    for (b, r, c), v in zip([(0, 0, 0), (0, 1, 2), (1, 3, 4)], value.detach()):
+        expected[b, :, r, c] = v
+    assert torch.equal(out.detach(), expected) and out.shape == x.shape
+    out.sum().backward()
+    written = torch.zeros(2, 4, 5, dtype=torch.bool)
+    written[0, 0, 0] = written[0, 1, 2] = written[1, 3, 4] = True
+    assert torch.equal(x.grad, (~written)[:, None].expand(-1, 3, -1, -1).double())
+    assert torch.equal(value.grad, torch.ones(3, 3, dtype=torch.float64))
