@@ -13,7 +13,8 @@ Two batched polygon kernels carry everything:
 
 Pairs whose circumscribed circles are apart, or that a separating axis proves disjoint, skip the intersection
 kernel (their area is exactly 0 either way). Rotated NMS needs only whether IoU exceeds its threshold for pairs in
-score order; pairs whose inscribed discs already overlap by more than that skip the kernel too.
+score order; pairs whose IoU an upper bound from the box parameters keeps below it, or whose inscribed discs
+already overlap by more than it, skip the kernel too.
 
 Both kernels run in a per-pair frame centred on the first box. The intersection accepts points within a tolerance scaled
 to the coordinates and drops ill-conditioned edge crossings unless they lie on both boxes; the hull uses exact
@@ -144,10 +145,17 @@ def _separated(ca: Tensor, cb: Tensor, margin: Tensor) -> Tensor:
     return (gap > margin[:, None]).any(-1)
 
 
+def _twice_area(c: Tensor) -> Tensor:
+    """``[P]`` twice the signed area of the rectangles ``c [P, 4, 2]`` (the cross product of two adjacent edges)."""
+    return _cross(c[:, 1] - c[:, 0], c[:, 3] - c[:, 0])
+
+
 def _pair_intersection(ca: Tensor, cb: Tensor) -> Tensor:
     """``[P]`` area of the intersection of CCW rectangles ``ca``, ``cb`` ``[P, 4, 2]``: 0 for pairs a separating axis
-    proves disjoint, the polygon kernel for the others (NMS inputs are mostly near but disjoint boxes)."""
+    proves disjoint and for zero-area rectangles, the polygon kernel for the others."""
     sep = _separated(ca.detach(), cb.detach(), SEPARATION_TOLS * _pair_tolerance(ca, cb))
+    # a rectangle of zero area (l or w exactly 0) meets nothing; the inside test would accept every point for it
+    sep = sep | (_twice_area(ca.detach()) == 0) | (_twice_area(cb.detach()) == 0)
     if not bool(sep.any()):
         return _polygon_intersection(ca, cb)
     keep = torch.nonzero(~sep).squeeze(1)
@@ -453,8 +461,13 @@ def _disc_chain_overlap(b: Tensor, ia: Tensor, ib: Tensor) -> Tensor:
 
 NMS_APART_MARGIN = 1e-3
 """NMS takes a pair as disjoint without the polygon kernel when a separating axis leaves a gap wider than this
-(metres, float64 from the box parameters): far wider than the kernel's own separation tolerance, so the kernel
-would have returned exactly 0 for it too."""
+many metres per metre of the pair's extent (centre distance plus both circumradii, at least 1 m; float64 from the
+box parameters): in float32 that is 30 times the kernel's own separation tolerance (SEPARATION_TOLS * TOL_ULPS
+machine epsilons of the pair's coordinates), so the kernel would have returned exactly 0 for the pair too."""
+
+NMS_SHORTCUT_DTYPES = (torch.float32, torch.float64)
+"""The dtypes whose polygon kernel errs far less than NMS_APART_MARGIN and NMS_BOUND_MARGIN: only for them do the
+parameter bounds decide pairs (in half precision the kernel's own rounding exceeds both margins)."""
 
 
 def _slab_bounds(b: Tensor, ia: Tensor, ib: Tensor) -> tuple[Tensor, Tensor]:
@@ -482,12 +495,13 @@ def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
     """``[N, N]`` bool, entry (i, j) for i < j: ``bev_iou(top[i], top[j]) > iou_threshold``; False elsewhere.
 
     Greedy NMS over boxes in score order reads only these entries. A pair is decided without the polygon kernel
-    when it cannot overlap (circumscribed circles apart, or a separating axis with a gap of more than
-    :data:`NMS_APART_MARGIN`, or an upper bound of the intersection whose IoU is below the threshold by
-    ``NMS_BOUND_MARGIN``, :func:`_slab_bounds`) or when discs inscribed in the two
-    boxes already overlap by more than ``iou_threshold + NMS_BOUND_MARGIN`` of their summed areas (IoU is at least
-    that, :func:`_disc_chain_overlap`); the rest get :func:`bev_iou`'s own per-pair arithmetic, so the result is
-    the same.
+    when its circumscribed circles are apart and, for float32 / float64 boxes of positive sizes
+    (:data:`NMS_SHORTCUT_DTYPES`), when a separating axis leaves a gap wider than :data:`NMS_APART_MARGIN`, when an
+    upper bound of the intersection gives an IoU below the threshold by ``NMS_BOUND_MARGIN`` (both
+    :func:`_slab_bounds`) or when discs inscribed in the two boxes already overlap by more than
+    ``iou_threshold + NMS_BOUND_MARGIN`` of their summed areas (IoU is at least that, :func:`_disc_chain_overlap`).
+    The rest get :func:`bev_iou`'s own per-pair arithmetic; the margins exceed its rounding (boxes of pedestrian
+    size and up), so the result is the same.
     """
     n = len(top)
     x, y, l, w, _ = _bev_params(top, "rotated_nms")
@@ -503,14 +517,20 @@ def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
     ia, ib = torch.nonzero(near, as_tuple=True)
     b = top.detach().to(torch.float64)
     area = b[:, 3] * b[:, 4] if b.shape[1] == 7 else b[:, 2] * b[:, 3]
-    # most near pairs of NMS inputs are disjoint or meet at a corner: no IoU above the threshold is possible
-    gap, upper_area = _slab_bounds(b, ia, ib)
-    total = area[ia] + area[ib]
-    maybe = (gap <= NMS_APART_MARGIN) & (upper_area > (iou_threshold - NMS_BOUND_MARGIN) * (total - upper_area))
-    ia, ib = ia[maybe], ib[maybe]
-    sure = _disc_chain_overlap(b, ia, ib) > (iou_threshold + NMS_BOUND_MARGIN) * (area[ia] + area[ib])
-    over[ia[sure], ib[sure]] = True
-    ja, jb = ia[~sure], ib[~sure]
+    ja, jb = ia, ib
+    # the bounds assume rectangles of positive sizes (the kernel's corner order) and a kernel far more precise
+    # than their margins
+    if top.dtype in NMS_SHORTCUT_DTYPES and bool(((l > 0) & (w > 0)).all()):
+        # most near pairs of NMS inputs are disjoint or meet at a corner: no IoU above the threshold is possible
+        gap, upper_area = _slab_bounds(b, ia, ib)
+        extent = (torch.hypot(x[ia] - x[ib], y[ia] - y[ib]) + reach[ia] + reach[ib]).to(torch.float64).clamp(min=1)
+        total = area[ia] + area[ib]
+        maybe = (gap <= NMS_APART_MARGIN * extent) & (
+            upper_area > (iou_threshold - NMS_BOUND_MARGIN) * (total - upper_area))
+        ia, ib = ia[maybe], ib[maybe]
+        sure = _disc_chain_overlap(b, ia, ib) > (iou_threshold + NMS_BOUND_MARGIN) * (area[ia] + area[ib])
+        over[ia[sure], ib[sure]] = True
+        ja, jb = ia[~sure], ib[~sure]
     if len(ja):
         inter = _over_pairs(_pair_intersection, top, top, ja, jb, "rotated_nms")
         union = (l * w)[ja] + (l * w)[jb] - inter

@@ -525,20 +525,63 @@ def test_nms_overlaps_equal_the_iou_matrix(dtype, thr):
         assert torch.equal(iou_module._later_overlaps(top, thr), expected)
 
 
-def test_nms_disc_bound_and_separating_axis_both_decide_pairs(monkeypatch):
-    """The clustered inputs above do reach both shortcuts (else the equality test would prove nothing)."""
-    top = _clustered_boxes(40, 8, torch.float64, 0)
-    polygon_pairs = []
-    real = iou_module._polygon_intersection
-    monkeypatch.setattr(iou_module, "_polygon_intersection", lambda ca, cb: polygon_pairs.append(len(ca)) or real(ca, cb))
-    iou_module._later_overlaps(top, 0.01)
-    by_polygon = sum(polygon_pairs)
-    monkeypatch.undo()
-    x, y = top[:, 0], top[:, 1]
-    reach = 0.5 * torch.hypot(top[:, 3], top[:, 4])
-    near = torch.triu((x[:, None] - x) ** 2 + (y[:, None] - y) ** 2 <= (reach[:, None] + reach) ** 2, diagonal=1)
-    overlapping = torch.triu(iou_module.bev_intersection_area(top, top) > 0, diagonal=1)
-    assert by_polygon < overlapping.sum() < near.sum()
+def _kernel_pairs(monkeypatch, top, thr):
+    """(``_later_overlaps(top, thr)``, how many pairs it sent to bev_iou's per-pair arithmetic)."""
+    counted = []
+    real = iou_module._pair_intersection
+    monkeypatch.setattr(iou_module, "_pair_intersection", lambda ca, cb: counted.append(len(ca)) or real(ca, cb))
+    over = iou_module._later_overlaps(top, thr)
+    monkeypatch.setattr(iou_module, "_pair_intersection", real)
+    return over, sum(counted)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_each_nms_shortcut_decides_pairs_the_kernel_would_decide_alike(monkeypatch, dtype):
+    """Switching off the separating-axis gap (which decides when the threshold is below NMS_BOUND_MARGIN: then the
+    upper bound rules nothing out), the slab upper bound or the disc lower bound in turn sends more pairs to the
+    per-pair arithmetic (so each shortcut decides pairs on these inputs) and changes no entry."""
+    top = _clustered_boxes(40, 8, dtype, 0)
+    real_slab, real_disc = iou_module._slab_bounds, iou_module._disc_chain_overlap
+
+    def no_gap(b, ia, ib):
+        return torch.full_like(real_slab(b, ia, ib)[0], -math.inf), real_slab(b, ia, ib)[1]
+
+    def no_upper(b, ia, ib):
+        return real_slab(b, ia, ib)[0], torch.full_like(real_slab(b, ia, ib)[1], math.inf)
+
+    def no_disc(b, ia, ib):
+        return torch.zeros(len(ia), dtype=b.dtype)
+
+    for name, fake, thr in [("_slab_bounds", no_gap, 0.0), ("_slab_bounds", no_upper, 0.01),
+                            ("_disc_chain_overlap", no_disc, 0.01), ("_disc_chain_overlap", no_disc, 0.0)]:
+        full, n_full = _kernel_pairs(monkeypatch, top, thr)
+        monkeypatch.setattr(iou_module, name, fake)
+        over, n = _kernel_pairs(monkeypatch, top, thr)
+        monkeypatch.setattr(iou_module, "_slab_bounds", real_slab)
+        monkeypatch.setattr(iou_module, "_disc_chain_overlap", real_disc)
+        assert torch.equal(over, full)
+        assert n > n_full, (fake.__name__, thr)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_nms_in_half_precision_asks_the_kernel(monkeypatch, dtype):
+    """In half precision the kernel's rounding exceeds the shortcuts' margins: they stay off, and every near pair
+    gets the kernel's own answer (the entries of bev_iou)."""
+    top = _clustered_boxes(10, 6, dtype, 2)
+    monkeypatch.setattr(iou_module, "_slab_bounds", lambda *a: pytest.fail("shortcut used in half precision"))
+    expected = torch.triu(bev_iou(top, top) > 0.01, diagonal=1)
+    assert torch.equal(iou_module._later_overlaps(top, 0.01), expected)
+
+
+def test_zero_area_boxes_overlap_nothing():
+    """A point or a segment inside a box has no area in common with it (the kernel's inside test accepts every
+    point for zero-length edges, so it must not be asked), and NMS does not let such a box suppress."""
+    box = (0, 0, 0, 2, 1, 1, 0.3)
+    point, segment = (0.1, 0, 0, 0, 0, 1, 0.3), (0, 0.1, 0, 1.0, 0, 1, 0.0)
+    assert bev_intersection_area(t64([point, segment]), t64([box])).tolist() == [[0.0], [0.0]]
+    assert bev_iou(t64([point, segment]), t64([box])).tolist() == [[0.0], [0.0]]
+    keep = rotated_nms(t64([point, box, segment]), torch.tensor([0.9, 0.8, 0.7]), 0.0)
+    assert keep.tolist() == [0, 1, 2]
 
 
 def test_slab_bounds_hand_cases():
@@ -564,15 +607,3 @@ def test_nms_parameter_bounds_hold_against_the_exact_areas():
     touching = exact > 0
     # the bounds are not vacuous: some overlapping pairs are bounded tightly from both sides
     assert int(((upper < 1.5 * exact) & touching).sum()) > 10 and int(((lower > 0.5 * exact) & touching).sum()) > 10
-
-
-def test_nms_upper_bound_rules_out_overlapping_pairs():
-    """Some near pairs that do overlap are still decided by the slab bound (their IoU cannot reach 0.01), so the
-    kernel never sees them; the equality test above shows the decision is the kernel's."""
-    top = _clustered_boxes(40, 8, torch.float64, 0)
-    ia, ib = torch.triu_indices(len(top), len(top), 1)
-    exact = bev_intersection_area(top, top)[ia, ib]
-    _, upper = iou_module._slab_bounds(top, ia, ib)
-    total = (top[:, 3] * top[:, 4])[ia] + (top[:, 3] * top[:, 4])[ib]
-    ruled_out = upper <= (0.01 - iou_module.NMS_BOUND_MARGIN) * (total - upper)
-    assert int((ruled_out & (exact > 0)).sum()) > 0

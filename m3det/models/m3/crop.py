@@ -54,37 +54,30 @@ def conv_patches(maps: torch.Tensor, batch: torch.Tensor, slot: torch.Tensor, ro
     ``sum_{c,i,j} weight[o, c, i, j] * maps[batch, slot, c, row0 + i, col0 + j]`` (zeros outside the map) — a
     convolution evaluated at a few cells.
 
-    Each frame's ``[C, H * W]`` plane is read with one index_select of the taps (tap-major, so the gathered
-    ``[C * k * k, N]`` block is already in ``weight``'s layout) and one matmul does the contraction: no patch
-    tensor with the channels innermost to reorder.
+    One index_select reads every tap of every query (tap-major, so the gathered ``[C * k * k, N]`` block is already
+    in ``weight``'s layout) and one matmul does the contraction: no patch tensor with the channels innermost to
+    reorder, no host sync.
     """
     B, S, C, H, W = maps.shape
     k = weight.shape[-1]
     batch, slot, row0, col0 = torch.broadcast_tensors(batch, slot, row0, col0)
     shape = batch.shape
     frame = (batch.clamp(0, B - 1) * S + slot.clamp(0, S - 1)).reshape(-1)  # [N]
+    N = len(frame)
     offs = torch.arange(k, device=maps.device)
-    rows = row0.reshape(1, 1, -1) + offs[:, None, None]  # [k, 1, N]
-    cols = col0.reshape(1, 1, -1) + offs[None, :, None]  # [1, k, N]
-    inside = ((rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)).reshape(k * k, -1)
-    pos = (rows.clamp(0, H - 1) * W + cols.clamp(0, W - 1)).reshape(k * k, -1)  # [k * k, N]
-    planes = maps.reshape(B * S, C, H * W)
-    if B * S == 1:
-        gathered = planes[0].index_select(1, pos.reshape(-1)).view(C, k * k, -1)
-        order = None
-    else:  # frame by frame, the queries sorted by frame (each frame's block is contiguous)
-        order = torch.argsort(frame, stable=True)
-        frames, counts = torch.unique_consecutive(frame[order], return_counts=True)
-        pos_sorted, inside = pos[:, order], inside[:, order]
-        blocks, start = [], 0
-        for f, n in zip(frames.tolist(), counts.tolist()):
-            blocks.append(planes[f].index_select(1, pos_sorted[:, start:start + n].reshape(-1)).view(C, k * k, n))
-            start += n
-        gathered = torch.cat(blocks, 2) if blocks else maps.new_zeros(C, k * k, 0)
-    gathered = gathered * inside.to(gathered.dtype)  # zero padding
-    out = (weight.reshape(weight.shape[0], C * k * k) @ gathered.reshape(C * k * k, -1)).T  # [N, O]
-    if order is not None:
-        out = out[torch.argsort(order)]
+    rows = row0.reshape(1, 1, N) + offs[:, None, None]  # [k, 1, N]
+    cols = col0.reshape(1, 1, N) + offs[None, :, None]  # [1, k, N]
+    inside = ((rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)).reshape(1, k * k, N)
+    pos = (rows.clamp(0, H - 1) * W + cols.clamp(0, W - 1)).reshape(k * k, N)  # tap-major
+    if B * S == 1:  # one plane: index its columns, nothing to materialise per channel
+        gathered = maps.reshape(C, H * W).index_select(1, pos.reshape(-1))
+    else:  # flat indexes into the whole [B * S * C * H * W] storage, channel by channel
+        base = frame * (C * H * W) + pos  # [k * k, N]
+        flat = base.reshape(1, k * k * N) + torch.arange(C, device=maps.device)[:, None] * (H * W)
+        gathered = maps.reshape(-1).index_select(0, flat.reshape(-1))
+    gathered = gathered.view(C, k * k, N)
+    gathered = torch.where(inside, gathered, gathered.new_zeros(()))  # zero padding (a clamped cell may be inf)
+    out = (weight.reshape(weight.shape[0], C * k * k) @ gathered.reshape(C * k * k, N)).T  # [N, O]
     return out.reshape(*shape, weight.shape[0])
 
 

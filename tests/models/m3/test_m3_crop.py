@@ -98,9 +98,27 @@ def test_conv_patches_equals_a_tap_by_tap_loop(B, S):
     assert conv_patches(maps, b.view(4, 10), s.view(4, 10), r0.view(4, 10), c0.view(4, 10), weight).shape == (4, 10, 3)
 
 
-def test_conv_patches_gradients():
-    g = torch.Generator().manual_seed(0)
-    maps = torch.randn(1, 2, 2, 4, 4, generator=g, dtype=torch.float64, requires_grad=True)
+@pytest.mark.parametrize("S", [1, 2])
+def test_conv_patches_gradients(S):
+    """Both read paths (one plane, several frames) pass gradients to the maps and the weights."""
+    g = torch.Generator().manual_seed(S)
+    maps = torch.randn(1, S, 2, 4, 4, generator=g, dtype=torch.float64, requires_grad=True)
     weight = torch.randn(2, 2, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
-    q = [torch.tensor(v) for v in ([0, 0, 0, 0], [1, 0, 1, 0], [-1, 2, 0, 3], [0, -2, 1, 2])]
+    q = [torch.tensor(v) for v in ([0, 0, 0, 0], [S - 1, 0, S - 1, 0], [-1, 2, 0, 3], [0, -2, 1, 2])]
     assert torch.autograd.gradcheck(lambda m, w: conv_patches(m, *q, w), (maps, weight))
+
+
+def test_conv_patches_of_no_queries_and_of_patches_off_the_map():
+    """No queries give an empty result; a patch wholly outside the map reads zeros even when the border cell
+    that its indexes are clamped to holds inf or NaN."""
+    maps = torch.randn(2, 2, 3, 4, 4)
+    maps[..., 0, 0] = float("nan")
+    maps[..., 3, 3] = float("inf")
+    weight = torch.randn(5, 3, 3, 3)
+    empty = torch.zeros(0, dtype=torch.long)
+    assert conv_patches(maps, empty, empty, empty, empty, weight).shape == (0, 5)
+    assert conv_patches(maps[:1, :1], empty, empty, empty, empty, weight).shape == (0, 5)
+    far = torch.tensor([-5, 9])
+    for m in (maps, maps[:1, :1]):
+        out = conv_patches(m, torch.zeros(2, dtype=torch.long), torch.zeros(2, dtype=torch.long), far, far, weight)
+        assert torch.equal(out, torch.zeros(2, 5))
