@@ -482,12 +482,12 @@ def _slab_bounds(b: Tensor, ia: Tensor, ib: Tensor) -> tuple[Tensor, Tensor]:
     sin_d = (sa * cb - ca * sb).abs()
     la, wa, lb, wb = 0.5 * l[ia], 0.5 * w[ia], 0.5 * l[ib], 0.5 * w[ib]
     # per axis: the centre offset along it, the own box's half extent, the other box's projected half extent
-    offset = torch.stack([dx * ca + dy * sa, dy * ca - dx * sa, dx * cb + dy * sb, dy * cb - dx * sb])  # [4, P]
+    offset = torch.stack([dx * ca + dy * sa, dy * ca - dx * sa, dx * cb + dy * sb, dy * cb - dx * sb]).abs()  # [4, P]
     own = torch.stack([la, wa, lb, wb])
     other = torch.stack([lb * cos_d + wb * sin_d, lb * sin_d + wb * cos_d,
                          la * cos_d + wa * sin_d, la * sin_d + wa * cos_d])
-    gap = (offset.abs() - own - other).amax(0)
-    overlap = (torch.minimum(own, offset.abs() + other) - torch.maximum(-own, offset.abs() - other)).clamp(min=0)
+    gap = (offset - own - other).amax(0)
+    overlap = (torch.minimum(own, offset + other) - torch.maximum(-own, offset - other)).clamp(min=0)
     return gap, torch.minimum(overlap[0] * overlap[1], overlap[2] * overlap[3])
 
 
@@ -528,7 +528,7 @@ def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
         maybe = (gap <= NMS_APART_MARGIN * extent) & (
             upper_area > (iou_threshold - NMS_BOUND_MARGIN) * (total - upper_area))
         ia, ib = ia[maybe], ib[maybe]
-        sure = _disc_chain_overlap(b, ia, ib) > (iou_threshold + NMS_BOUND_MARGIN) * (area[ia] + area[ib])
+        sure = _disc_chain_overlap(b, ia, ib) > (iou_threshold + NMS_BOUND_MARGIN) * total[maybe]
         over[ia[sure], ib[sure]] = True
         ja, jb = ia[~sure], ib[~sure]
     if len(ja):
