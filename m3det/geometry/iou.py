@@ -491,10 +491,34 @@ def _slab_bounds(b: Tensor, ia: Tensor, ib: Tensor) -> tuple[Tensor, Tensor]:
     return gap, torch.minimum(overlap[0] * overlap[1], overlap[2] * overlap[3])
 
 
-def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
-    """``[N, N]`` bool, entry (i, j) for i < j: ``bev_iou(top[i], top[j]) > iou_threshold``; False elsewhere.
+def _surely_suppressed(sure: np.ndarray, unsure: np.ndarray) -> np.ndarray:
+    """``[N]`` bool: the boxes that greedy NMS over ``[N, N]`` overlaps (boxes in score order, entries i < j)
+    suppresses whatever the ``unsure`` entries turn out to be, given that every ``sure`` entry is an overlap.
 
-    Greedy NMS over boxes in score order reads only these entries. A pair is decided without the polygon kernel
+    One pass in score order (an entry only points down the order): a box that no box before it may overlap, except
+    boxes already known suppressed, is surely kept; a sure overlap with a surely kept box surely suppresses.
+    """
+    out = np.zeros(len(sure), dtype=bool)
+    doubt = np.zeros(len(sure), dtype=bool)  # some box not known suppressed may overlap it
+    for i in range(len(sure)):
+        if out[i]:
+            continue
+        if doubt[i]:
+            doubt |= sure[i] | unsure[i]
+        else:
+            out |= sure[i]
+            doubt |= unsure[i]
+    return out
+
+
+def _later_overlaps(top: Tensor, iou_threshold: float, labels: Tensor | None = None, lazy: bool = False) -> Tensor:
+    """``[N, N]`` bool, entry (i, j) for i < j: ``bev_iou(top[i], top[j]) > iou_threshold`` (and, with ``labels``
+    ``[N]``, ``labels[i] == labels[j]``); False elsewhere.
+
+    Greedy NMS over boxes in score order reads only these entries. With ``lazy``, pairs with a box that greedy NMS
+    suppresses anyway (:func:`_surely_suppressed`, from the pairs the shortcuts below decide) are not sent to the
+    polygon kernel and read False: the greedy pass ends the same, and most kernel pairs of anchor clusters are
+    among suppressed boxes. A pair is decided without the polygon kernel
     when its circumscribed circles are apart and, for float32 / float64 boxes of positive sizes
     (:data:`NMS_SHORTCUT_DTYPES`), when a separating axis leaves a gap wider than :data:`NMS_APART_MARGIN`, when an
     upper bound of the intersection gives an IoU below the threshold by ``NMS_BOUND_MARGIN`` (both
@@ -510,10 +534,12 @@ def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
         return over
     upper = torch.ones(n, n, dtype=torch.bool, device=top.device).triu(1)
     if iou_threshold < 0:  # every IoU is >= 0
-        return upper
+        return upper if labels is None else upper & (labels[:, None] == labels[None])
     reach = _circumradius(l, w)
     # one broadcast over the whole matrix: cheaper than gathering the N^2 / 2 pairs first
     near = _circles_meet(x[:, None] - x[None], y[:, None] - y[None], reach[:, None], reach[None]) & upper
+    if labels is not None:
+        near &= labels[:, None] == labels[None]
     ia, ib = torch.nonzero(near, as_tuple=True)
     b = top.detach().to(torch.float64)
     area = b[:, 3] * b[:, 4] if b.shape[1] == 7 else b[:, 2] * b[:, 3]
@@ -531,6 +557,12 @@ def _later_overlaps(top: Tensor, iou_threshold: float) -> Tensor:
         sure = _disc_chain_overlap(b, ia, ib) > (iou_threshold + NMS_BOUND_MARGIN) * total[maybe]
         over[ia[sure], ib[sure]] = True
         ja, jb = ia[~sure], ib[~sure]
+        if lazy and len(ja):
+            unsure = np.zeros((n, n), dtype=bool)
+            unsure[ja.cpu().numpy(), jb.cpu().numpy()] = True
+            gone = torch.from_numpy(_surely_suppressed(over.cpu().numpy(), unsure)).to(top.device)
+            ask = ~(gone[ja] | gone[jb])
+            ja, jb = ja[ask], jb[ask]
     if len(ja):
         inter = _over_pairs(_pair_intersection, top, top, ja, jb, "rotated_nms")
         union = (l * w)[ja] + (l * w)[jb] - inter
@@ -550,10 +582,7 @@ def _greedy_nms(boxes: Tensor, scores: Tensor, labels: Tensor | None, iou_thresh
     if pre_max is not None:
         order = order[:pre_max]
     top = boxes[order]
-    over = _later_overlaps(top, iou_threshold)
-    if labels is not None:
-        top_labels = labels[order]
-        over &= top_labels[:, None] == top_labels[None]
+    over = _later_overlaps(top, iou_threshold, None if labels is None else labels[order], lazy=True)
     # The greedy pass is inherently sequential; it runs on a CPU copy of the boolean matrix.
     over_np = over.cpu().numpy()
     suppressed = np.zeros(len(order), dtype=bool)

@@ -563,6 +563,59 @@ def test_each_nms_shortcut_decides_pairs_the_kernel_would_decide_alike(monkeypat
         assert n > n_full, (fake.__name__, thr)
 
 
+def test_surely_suppressed_hand_cases():
+    """Entries point down the score order. 0 -> 1 sure, 1 -> 2 sure: 1 goes, so 2 stays (only a suppressed box
+    overlaps it). 0 -> 1 unsure: 1 may stay, so 1's sure overlap leaves 2 in doubt. 0 -> 1 and 0 -> 2 sure: both
+    go, whatever 1 -> 2 is."""
+    def run(sure_pairs, unsure_pairs, n=3):
+        sure, unsure = np.zeros((n, n), bool), np.zeros((n, n), bool)
+        for i, j in sure_pairs:
+            sure[i, j] = True
+        for i, j in unsure_pairs:
+            unsure[i, j] = True
+        return iou_module._surely_suppressed(sure, unsure).tolist()
+
+    assert run([(0, 1), (1, 2)], []) == [False, True, False]
+    assert run([(1, 2)], [(0, 1)]) == [False, False, False]
+    assert run([(0, 1), (0, 2)], [(1, 2)]) == [False, True, True]
+    assert run([], [(0, 1), (0, 2)]) == [False, False, False]
+
+
+def _greedy_over(over: torch.Tensor) -> list[int]:
+    keep, gone = [], np.zeros(len(over), bool)
+    for i, row in enumerate(over.numpy()):
+        if not gone[i]:
+            keep.append(i)
+            gone |= row
+    return keep
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("thr", [0.0, 0.01, 0.1, 0.5])
+def test_lazy_nms_overlaps_skip_suppressed_pairs_and_keep_the_greedy_choice(monkeypatch, dtype, thr):
+    """With ``lazy`` the kernel is not asked about pairs with a box that greedy NMS suppresses anyway: at most as
+    many kernel pairs (far fewer at low thresholds), and the greedy pass over the lazy matrix keeps exactly the boxes it keeps
+    over the full IoU matrix (per class too)."""
+    for seed in range(3):
+        top = _clustered_boxes(40, 8, dtype, seed)
+        labels = torch.randint(0, 2, (len(top),), generator=torch.Generator().manual_seed(seed))
+        full = torch.triu(bev_iou(top, top) > thr, diagonal=1)
+        counted = []
+        real = iou_module._pair_intersection
+        monkeypatch.setattr(iou_module, "_pair_intersection", lambda ca, cb: counted.append(len(ca)) or real(ca, cb))
+        eager = iou_module._later_overlaps(top, thr)
+        n_eager = sum(counted)
+        lazy = iou_module._later_overlaps(top, thr, lazy=True)
+        n_lazy = sum(counted) - n_eager
+        monkeypatch.setattr(iou_module, "_pair_intersection", real)
+        assert torch.equal(eager, full)
+        # at NMS's low thresholds most pairs of a cluster are sure overlaps, so most boxes are surely suppressed
+        assert n_lazy <= n_eager and (thr > 0.01 or n_lazy < 0.5 * n_eager), (n_lazy, n_eager)
+        assert _greedy_over(lazy) == _greedy_over(full)
+        same = labels[:, None] == labels[None]
+        assert _greedy_over(iou_module._later_overlaps(top, thr, labels, lazy=True)) == _greedy_over(full & same)
+
+
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_nms_in_half_precision_asks_the_kernel(monkeypatch, dtype):
     """In half precision the kernel's rounding exceeds the shortcuts' margins: they stay off, and every near pair
