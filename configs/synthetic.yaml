@@ -25,7 +25,12 @@ model:
     num_filters: [32, 64, 64]
     upsample_strides: [1, 2, 4]
     num_upsample_filters: [32, 32, 32]
+  head:
+    tracker_score_threshold: 0.1     # the tracker reads stage 1's own output set (BENCHMARKS, "Stage 2 vs stage 1",
+                                     # session 7: at least as accurate as 0.05 here, and the step's NMS and tracker
+                                     # skip ~450 boxes a frame)
   stage2:
+    fusion_scope: tracks             # the configuration that beats the controls on this data (BENCHMARKS)
     num_frames: 5
     crop_expansion: 2
     attention_heads: 2
@@ -33,6 +38,10 @@ model:
     mstr_heads: 2
     radar_encoder:
       pfn_channels: [16]
+tracking:                            # with fusion_scope tracks: the measured configuration (BENCHMARKS)
+  birth_score_threshold: 0.1         # every output detection may start a track: most objects stage 1 misses
+                                     # were seen only below 0.3 in the frames before (BENCHMARKS, session 3)
+  max_age: 4                         # a coasting track reaches stage 2 for 4 missed frames (the bank's n - 1)
 training:
   batch_size: 4
   epochs: 12
