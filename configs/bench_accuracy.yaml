@@ -7,14 +7,15 @@ vod:
   preset: synthetic
   synth: {clips: 12, frames: 80}
   detectors: [camera_radar, radar_only]
-  overrides:                         # the recipe of docs/BENCHMARKS.md "Stage 2 vs stage 1", session 5
+  overrides:                         # the recipe of docs/BENCHMARKS.md "Stage 2 vs stage 1", session 7
     - training.num_threads=1
-    - training.epochs=6                # stage 1: 6 epochs, validated every 2, its best.pt builds the cache
-    - training.val_every=2
-    - training.stage2_epochs=3         # stage 2 and control (a): 3 epochs
-    - tracking.birth_score_threshold=0.1
-    - tracking.max_age=4
+    - training.epochs=12               # stage 1: the preset's 12 epochs (the tables' stage-1 checkpoints); validated
+    - training.val_every=6             #   at 6 and 12, its best.pt builds the cache; stage 2 at its last epoch
+    - training.stage2_epochs=6         # stage 2 and control (a): the preset's 6 epochs
+    - tracking.birth_score_threshold=0.1   # the rest restates the synthetic preset's own values, so that the
+    - tracking.max_age=4                   # benchmark keeps its recipe if the preset changes
     - model.stage2.fusion_scope=tracks
+    - model.head.tracker_score_threshold=0.1
 tj4d:
   preset: tj4d
   # TJ4DRadSet's protocol has no pixel-height filter, so the small 640 x 400 PNG suffices (PNGs decode in full)

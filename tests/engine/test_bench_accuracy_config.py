@@ -15,7 +15,8 @@ def test_shipped_benchmark_runs_validate():
     # the recipe BENCHMARKS documents, read back through the config system
     assert (cfg.tracking.birth_score_threshold, cfg.tracking.max_age) == (0.1, 4)
     assert cfg.model.stage2.fusion_scope == "tracks"
-    assert (cfg.training.epochs, cfg.training.val_every, cfg.training.stage2_epochs) == (6, 2, 3)
+    assert cfg.model.head.tracker_score_threshold == 0.1
+    assert (cfg.training.epochs, cfg.training.val_every, cfg.training.stage2_epochs) == (12, 6, 6)
 
 
 def test_bad_override_is_refused_at_load():
