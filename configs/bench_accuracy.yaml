@@ -9,8 +9,8 @@ vod:
   detectors: [camera_radar, radar_only]
   overrides:                         # the recipe of docs/BENCHMARKS.md "Stage 2 vs stage 1", session 7
     - training.num_threads=1
-    - training.epochs=12               # stage 1: the preset's 12 epochs (the tables' stage-1 checkpoints); validated
-    - training.val_every=6             #   at 6 and 12, its best.pt builds the cache; stage 2 at its last epoch
+    - training.epochs=12               # stage 1: the preset's 12 epochs, as the tables' stage-1 checkpoints (those were
+    - training.val_every=6             #   validated at 4, 8, 12; best at 12); its best.pt builds the cache
     - training.stage2_epochs=6         # stage 2 and control (a): the preset's 6 epochs
     - tracking.birth_score_threshold=0.1   # the rest restates the synthetic preset's own values, so that the
     - tracking.max_age=4                   # benchmark keeps its recipe if the preset changes

@@ -27,8 +27,8 @@ model:
     num_upsample_filters: [32, 32, 32]
   head:
     tracker_score_threshold: 0.1     # the tracker reads stage 1's own output set (BENCHMARKS, "Stage 2 vs stage 1",
-                                     # session 7: at least as accurate as 0.05 here, and the step's NMS and tracker
-                                     # skip ~450 boxes a frame)
+                                     # session 7: at least as accurate as 0.05 here; the step's NMS skips ~450 boxes
+                                     # a frame and the tracker ~120 detections)
   stage2:
     fusion_scope: tracks             # the configuration that beats the controls on this data (BENCHMARKS)
     num_frames: 5

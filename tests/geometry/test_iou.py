@@ -579,6 +579,10 @@ def test_surely_suppressed_hand_cases():
     assert run([(1, 2)], [(0, 1)]) == [False, False, False]
     assert run([(0, 1), (0, 2)], [(1, 2)]) == [False, True, True]
     assert run([], [(0, 1), (0, 2)]) == [False, False, False]
+    # doubt travels down a chain: 1 may stay, so 2 may go, so 2's sure overlap does not settle 3
+    assert run([(2, 3)], [(0, 1), (1, 2)], n=4) == [False, False, False, False]
+    # ... but a box behind a surely kept one is settled: 0 keeps, 1 goes, 2 (only 1 overlaps it) stays, 3 goes
+    assert run([(0, 1), (2, 3)], [(1, 2)], n=4) == [False, True, False, True]
 
 
 def _greedy_over(over: torch.Tensor) -> list[int]:
@@ -594,8 +598,8 @@ def _greedy_over(over: torch.Tensor) -> list[int]:
 @pytest.mark.parametrize("thr", [0.0, 0.01, 0.1, 0.5])
 def test_lazy_nms_overlaps_skip_suppressed_pairs_and_keep_the_greedy_choice(monkeypatch, dtype, thr):
     """With ``lazy`` the kernel is not asked about pairs with a box that greedy NMS suppresses anyway: at most as
-    many kernel pairs (far fewer at low thresholds), and the greedy pass over the lazy matrix keeps exactly the boxes it keeps
-    over the full IoU matrix (per class too)."""
+    many kernel pairs (far fewer at low thresholds), and the greedy pass over the lazy matrix keeps exactly the
+    boxes it keeps over the full IoU matrix (per class too)."""
     for seed in range(3):
         top = _clustered_boxes(40, 8, dtype, seed)
         labels = torch.randint(0, 2, (len(top),), generator=torch.Generator().manual_seed(seed))
