@@ -533,13 +533,13 @@ def _later_overlaps(top: Tensor, iou_threshold: float, labels: Tensor | None = N
     if n < 2:
         return over
     upper = torch.ones(n, n, dtype=torch.bool, device=top.device).triu(1)
+    if labels is not None:  # only pairs of one class count, for the pair tests and the suppressed boxes alike
+        upper &= labels[:, None] == labels[None]
     if iou_threshold < 0:  # every IoU is >= 0
-        return upper if labels is None else upper & (labels[:, None] == labels[None])
+        return upper
     reach = _circumradius(l, w)
     # one broadcast over the whole matrix: cheaper than gathering the N^2 / 2 pairs first
     near = _circles_meet(x[:, None] - x[None], y[:, None] - y[None], reach[:, None], reach[None]) & upper
-    if labels is not None:
-        near &= labels[:, None] == labels[None]
     ia, ib = torch.nonzero(near, as_tuple=True)
     b = top.detach().to(torch.float64)
     area = b[:, 3] * b[:, 4] if b.shape[1] == 7 else b[:, 2] * b[:, 3]
