@@ -274,6 +274,11 @@ class Stage2Config(_Strict):
     """Make the fusion residual on F_G,t with BN's scale starting at zero, so stage 2 (its head initialised from
     stage 1's) starts exactly at stage 1's detections, in training as in evaluation; false: the paper's plain
     CBR block from a random start."""
+    fusion_current: bool = True
+    """Feed F_G,t into the fusion convolution, as the paper's Concat does; false (needs ``fusion_identity_init``):
+    the convolution reads the trajectory features alone and F_G,t enters only through the residual, so stage 2
+    adds what the history says to the current map without re-learning the current map itself (an extra layer
+    trained on training-frame features, which stage 1 fits far better than validation ones)."""
     fusion_scope: Literal["map", "tracks"] = "map"
     """Where the fusion block applies: ``map``, every F_G cell (the paper's CBR over the whole fused map);
     ``tracks``, only the cells within the convolution's reach of a reprojected track, every other cell keeping
@@ -295,6 +300,9 @@ class Stage2Config(_Strict):
     def _branches(self) -> "Stage2Config":
         if not (self.use_goa or self.use_lga):
             raise ValueError("use_goa and use_lga are both false: stage 2 needs at least one feature branch")
+        if not (self.fusion_current or self.fusion_identity_init):
+            raise ValueError("fusion_current false needs fusion_identity_init true: without the residual the fused "
+                             "map would lose F_G,t")
         return self
 
 

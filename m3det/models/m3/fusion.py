@@ -12,7 +12,9 @@ anchor head (and its weights) applies. With ``fusion_identity_init`` the block i
 ``ReLU(F_BEV,t^G + BN(Conv3x3(Concat(...))))`` with BN's scale starting at zero: F_G is non-negative (it leaves
 a ReLU), so stage 2 starts exactly as stage 1 in training as in evaluation (an identity convolution followed by
 BN does not: in training BN normalises F_G with the batch's statistics and the ReLU then halves it). The scale
-gets a gradient at the first step and the temporal path from the second.
+gets a gradient at the first step and the temporal path from the second. ``current_input=False``
+(``model.stage2.fusion_current``, residual only) drops F_BEV,t^G from the Concat: the block then adds
+``BN(Conv3x3(Concat(F_BEV,s^L, F_BEV,s^G)))`` to F_G,t, a change made of trajectory features alone.
 
 ``scope="tracks"`` (``model.stage2.fusion_scope``) applies the block only at the cells within the convolution's
 reach of a written cell (its 3x3 dilation, :func:`sparse_conv`'s targets) and keeps F_G,t elsewhere; BN then
@@ -128,16 +130,21 @@ class TemporalFusion(nn.Module):
         footprint: ``model.stage2.footprint_reprojection``.
         identity_init: ``model.stage2.fusion_identity_init``.
         scope: ``model.stage2.fusion_scope`` (``map`` or ``tracks``).
+        current_input: ``model.stage2.fusion_current``: F_G,t is an input of the convolution (false: of the
+            residual only, which ``identity_init`` must then give).
     """
 
     def __init__(self, current_channels: int, temporal_channels: list[int], grid: BEVGrid, footprint: bool,
-                 identity_init: bool, scope: str = "map"):
+                 identity_init: bool, scope: str = "map", current_input: bool = True):
         super().__init__()
         if scope not in ("map", "tracks"):
             raise ValueError(f"fusion scope must be map or tracks, got {scope!r}")
+        if not (current_input or identity_init):
+            raise ValueError("a fusion without F_G,t as a convolution input needs the residual (identity_init)")
         self.grid, self.footprint, self.scope = grid, footprint, scope
         self.temporal_channels = list(temporal_channels)
-        c_in = sum(temporal_channels) + current_channels
+        self.current_input = current_input
+        c_in = sum(temporal_channels) + (current_channels if current_input else 0)
         self.conv = nn.Conv2d(c_in, current_channels, FUSION_KERNEL, padding=FUSION_KERNEL // 2, bias=False)
         self.norm = nn.BatchNorm2d(current_channels, eps=BN_EPS, momentum=BN_MOMENTUM)
         self.residual = identity_init
@@ -151,7 +158,7 @@ class TemporalFusion(nn.Module):
         self._check(temporal)
         if self.training:
             canvases = reproject(temporal, traj, self.grid, current.shape[0], self.footprint)
-            x = torch.cat([*canvases, current], dim=1)
+            x = torch.cat([*canvases, current] if self.current_input else canvases, dim=1)
             out = self.norm(self.conv(x))
         else:
             out = self._conv_bn_sparse(current, temporal, traj)
@@ -178,7 +185,8 @@ class TemporalFusion(nn.Module):
             zero = sum(p.sum() for p in self.parameters()) * 0.0
             return cell, current.new_zeros(0, current.shape[1]) + zero.to(current.dtype)
         target, value = self._temporal_share(temporal, cell, track, weight[:, :c_t], current)
-        value = value + conv_at(current, target, weight[:, c_t:].to(current.dtype))  # [Q, C]
+        if self.current_input:
+            value = value + conv_at(current, target, weight[:, c_t:].to(current.dtype))  # [Q, C]
         # BN over the Q touched cells (at least 4: a written cell and its in-grid neighbours)
         value = F.batch_norm(value, bn.running_mean, bn.running_var, bn.weight, bn.bias, self.training,
                              bn.momentum, bn.eps).to(current.dtype)
@@ -206,8 +214,11 @@ class TemporalFusion(nn.Module):
         scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
         weight = self.conv.weight * scale[:, None, None, None]
         bias = bn.bias - bn.running_mean * scale
-        out = F.conv2d(current, weight[:, c_t:].to(current.dtype), bias.to(current.dtype),
-                       padding=FUSION_KERNEL // 2).contiguous()
+        if self.current_input:
+            out = F.conv2d(current, weight[:, c_t:].to(current.dtype), bias.to(current.dtype),
+                           padding=FUSION_KERNEL // 2).contiguous()
+        else:  # the convolution of the zero canvases, BN's shift alone
+            out = bias.to(current.dtype)[None, :, None, None].expand_as(current).contiguous()
         cell, track = reprojection_cells(traj, self.grid, current.shape[0], self.footprint)
         if len(cell) == 0 or c_t == 0:
             return out

@@ -58,7 +58,7 @@ class SecondStage(nn.Module):
             self.mstr_local = MSTR(c_g, s2.mstr_heads, s2.use_mstr)
         branches = int(s2.use_lga) + int(s2.use_goa)
         self.fusion = TemporalFusion(c, [c_g] * branches, grid, s2.footprint_reprojection, s2.fusion_identity_init,
-                                     s2.fusion_scope)
+                                     s2.fusion_scope, s2.fusion_current)
         self.head = AnchorHead(c, cfg.model.head, grid)
 
     @classmethod

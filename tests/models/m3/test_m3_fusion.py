@@ -134,11 +134,12 @@ def test_fusion_starts_as_the_identity_on_the_current_map(mode):
         plain(current, [], traj)
 
 
-@pytest.mark.parametrize("residual", [False, True])
-def test_inference_convolution_equals_the_dense_one(residual):
-    """Inference convolves only around the written cells; the reference is F.conv2d over the full canvases."""
+@pytest.mark.parametrize("residual, current_input", [(False, True), (True, True), (True, False)])
+def test_inference_convolution_equals_the_dense_one(residual, current_input):
+    """Inference convolves only around the written cells; the reference is F.conv2d over the full canvases (with
+    F_G,t among its inputs or, ``current_input=False``, not)."""
     torch.manual_seed(1)
-    fusion = TemporalFusion(6, [4, 3], GRID, footprint=True, identity_init=residual)
+    fusion = TemporalFusion(6, [4, 3], GRID, footprint=True, identity_init=residual, current_input=current_input)
     with torch.no_grad():  # trained-looking weights and statistics (identity_init zeroes BN's scale)
         fusion.norm.weight.uniform_(0.5, 1.5)
         fusion.norm.bias.uniform_(-0.2, 0.2)
@@ -155,7 +156,8 @@ def test_inference_convolution_equals_the_dense_one(residual):
     current = torch.relu(torch.randn(2, 6, 10, 10))
     temporal = [torch.randn(5, 4), torch.randn(5, 3)]
     canvases = reproject(temporal, traj, GRID, batch_size=2, footprint=True)
-    dense = torch.nn.functional.conv2d(torch.cat([*canvases, current], 1), fusion.conv.weight, padding=1)
+    inputs = [*canvases, current] if current_input else canvases
+    dense = torch.nn.functional.conv2d(torch.cat(inputs, 1), fusion.conv.weight, padding=1)
     bn = fusion.norm
     dense = (dense - bn.running_mean[:, None, None]) / torch.sqrt(bn.running_var[:, None, None] + bn.eps)
     dense = dense * bn.weight[:, None, None] + bn.bias[:, None, None]
@@ -173,8 +175,9 @@ def test_inference_convolution_equals_the_dense_one(residual):
     empty = TrajectoryBatch.empty(1, 1)
     with torch.no_grad():
         got0 = fusion(current, [torch.zeros(0, 4), torch.zeros(0, 3)], empty)
-    dense0 = torch.nn.functional.conv2d(torch.cat([torch.zeros(2, 7, 10, 10), current], 1), fusion.conv.weight,
-                                        padding=1)
+    zeros = [torch.zeros(2, 7, 10, 10)]
+    dense0 = torch.nn.functional.conv2d(torch.cat(zeros + [current] if current_input else zeros, 1),
+                                        fusion.conv.weight, padding=1)
     dense0 = (dense0 - bn.running_mean[:, None, None]) / torch.sqrt(bn.running_var[:, None, None] + bn.eps)
     dense0 = dense0 * bn.weight[:, None, None] + bn.bias[:, None, None]
     torch.testing.assert_close(got0, torch.relu(current + dense0 if residual else dense0), rtol=1e-5, atol=1e-5)
@@ -205,18 +208,20 @@ def _reach(traj, batch_size=2):
     return torch.nn.functional.max_pool2d(written, 3, stride=1, padding=1)[:, 0] > 0
 
 
-@pytest.mark.parametrize("residual", [False, True])
+@pytest.mark.parametrize("residual, current_input", [(False, True), (True, True), (True, False)])
 @pytest.mark.parametrize("mode", ["eval", "train"])
-def test_tracks_scope_applies_the_block_only_near_the_tracks(residual, mode):
+def test_tracks_scope_applies_the_block_only_near_the_tracks(residual, current_input, mode):
     """``scope="tracks"``: the dense block at the reach of the written cells (BN over those cells alone in
     training), F_G,t untouched everywhere else."""
     torch.manual_seed(2)
     fusion = _trained_looking(TemporalFusion(6, [4, 3], GRID, footprint=True, identity_init=residual,
-                                             scope="tracks")).train(mode == "train")
+                                             scope="tracks", current_input=current_input)).train(mode == "train")
+    assert fusion.conv.in_channels == (13 if current_input else 7)
     traj, current, temporal = _scope_case()
     reach = _reach(traj)
     canvases = reproject(temporal, traj, GRID, batch_size=2, footprint=True)
-    conv = torch.nn.functional.conv2d(torch.cat([*canvases, current], 1), fusion.conv.weight, padding=1)
+    inputs = [*canvases, current] if current_input else canvases
+    conv = torch.nn.functional.conv2d(torch.cat(inputs, 1), fusion.conv.weight, padding=1)
     at = conv.permute(0, 2, 3, 1)[reach]  # [Q, C]
     bn = fusion.norm
     if mode == "train":
@@ -347,3 +352,13 @@ def test_scatter_cells_writes_only_the_targets_and_passes_gradients():
     written[0, 0, 0] = written[0, 1, 2] = written[1, 3, 4] = True
     assert torch.equal(x.grad, (~written)[:, None].expand(-1, 3, -1, -1).double())
     assert torch.equal(value.grad, torch.ones(3, 3, dtype=torch.float64))
+
+
+def test_a_fusion_without_the_current_map_needs_the_residual():
+    with pytest.raises(ValueError, match="needs the residual"):
+        TemporalFusion(6, [4], GRID, footprint=True, identity_init=False, current_input=False)
+    from m3det.config import load
+    from m3det.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="fusion_identity_init"):
+        load("synthetic", ["model.stage2.fusion_current=false", "model.stage2.fusion_identity_init=false"])
