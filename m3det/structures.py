@@ -397,6 +397,13 @@ class TrajectoryBatch:
                                  f"{list(t.shape)}")
         return self
 
+    _STEP_FIELDS = ("history_slot", "ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset")
+
+    def steps(self, index: slice) -> "TrajectoryBatch":
+        """The same trajectories over the steps ``index`` selects (a slice of the n axis); e.g. ``slice(-1, None)``,
+        the current step alone: what streaming runs the per-step branches on (earlier steps' are kept)."""
+        return replace(self, **{k: getattr(self, k)[:, index] for k in self._STEP_FIELDS})
+
     @classmethod
     def empty(cls, num_steps: int, max_candidates: int, device: torch.device | str = "cpu") -> "TrajectoryBatch":
         """No trajectories (a frame without tracks): every stage-2 module accepts it."""

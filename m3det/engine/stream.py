@@ -9,9 +9,12 @@ one checkpoint) and its online loop. Per frame, :meth:`M3Detector.step`:
 3. tracks stage 1's detections (:class:`ClipTracker`), pushes F_G, F_L, points and the tracker's record into the
    :class:`~m3det.tracking.memory_bank.MemoryBank`;
 4. assembles the trajectories over the bank (:func:`~m3det.tracking.assemble.assemble_trajectories`, the one
-   assembly path), crops the bank's maps and runs stage 2 on the current F_G.
+   assembly path), crops the bank's maps at the current step, runs stage 2's branches on that step
+   (:meth:`~m3det.models.m3.second_stage.SecondStage.step_features`) and keeps the result in the bank; the earlier
+   steps are read back from the frames that kept them (each was its frame's current step), then MSTR, the
+   fusion and the head run on the current F_G.
 
-History frames are never run through stage 1 again. :class:`StreamPredict` runs a split (``m3det eval``,
+History frames are never run through stage 1 again, nor through stage 2's per-step branches. :class:`StreamPredict` runs a split (``m3det eval``,
 validation, ``m3det infer``) through this loop, clip by clip in time order (:func:`stream_order`).
 The stage-2 cache (:mod:`m3det.engine.cache`) runs steps 1-3 with the same :class:`ClipTracker` and
 :func:`starts_new_clip`, so training sees the records streaming makes.
@@ -241,14 +244,26 @@ class M3Detector(nn.Module):
             st.bank.push(BankFrame.from_batch(batch, output, tracks, radar_map=radar_map))
         with t("trajectories and crops"):
             traj = assemble_trajectories(st.bank, self.cfg.tracking, self.cfg.model.stage2.num_frames)
-            crops = self.stage2.crop(traj, st.bank.global_maps(), st.bank.local_maps())
-            if self.cfg.model.stage2.control_shuffle_history:  # control (c): see m3det.engine.stage2_data
+            # Each earlier step was some frame's current step, computed then and kept in the bank: only the
+            # current step is cropped and run through the branches (control (c) reads other tracks' steps).
+            keep = not self.cfg.model.stage2.control_shuffle_history
+            now = traj.steps(slice(-1, None)) if keep else traj
+            crops = self.stage2.crop(now, st.bank.global_maps(), st.bank.local_maps())
+            if not keep:  # control (c): see m3det.engine.stage2_data
                 from m3det.engine.stage2_data import shuffle_generator, shuffle_history
 
                 traj, crops = shuffle_history(traj, crops, shuffle_generator(self.cfg.training.seed, frame.frame_id))
         with t("stage 2"):
             base = output.predictions if self.shares_head() else None
-            pred = self.stage2(output.global_bev, traj, crops, base=base, pillar_map=st.bank.radar_maps())
+            steps = self.stage2.step_features(now, crops, pillar_map=st.bank.radar_maps())
+            if keep:
+                st.bank.keep_steps(traj.track_id, steps[:, 0])
+                steps = st.bank.steps_of(traj.track_id, traj.ref_valid)
+                if steps is None:  # a held frame kept none (its stage 2 failed): every step from its crops
+                    steps = self.stage2.step_features(traj, self.stage2.crop(traj, st.bank.global_maps(),
+                                                                             st.bank.local_maps()),
+                                                      pillar_map=st.bank.radar_maps())
+            pred = self.stage2(output.global_bev, traj, None, base=base, steps=steps)
         with t("stage-2 NMS"):
             dets = self.stage2.detect(pred)
         return dets, batch, output

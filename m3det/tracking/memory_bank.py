@@ -90,6 +90,10 @@ class _Entry:
     detections: Detections
     pose: np.ndarray | None
     has_radar_map: bool
+    step_ids: np.ndarray | None = None
+    """``[R_k]`` int64 ascending track ids of the kept stage-2 step features (:meth:`MemoryBank.keep_steps`)."""
+    steps: torch.Tensor | None = None
+    """``[R_k, C_s]`` their features."""
 
 
 class MemoryBank:
@@ -156,6 +160,51 @@ class MemoryBank:
         self._entries.append(_Entry(slot, frame.tracks, frame.points.detach(), dets, pose,
                                     frame.radar_map is not None))
         return restarted
+
+    def keep_steps(self, track_ids: torch.Tensor, features: torch.Tensor) -> None:
+        """Keep stage 2's per-step features of the newest frame: ``[R]`` track ids (its trajectories) and
+        ``[R, C_s]`` their current step's features. A step depends on its own frame alone and the weights are
+        frozen while streaming, so later frames read it back (:meth:`steps_of`) instead of computing it again."""
+        self._need_frames()
+        ids = track_ids.detach().cpu().numpy().astype(np.int64)
+        if features.dim() != 2 or len(features) != len(ids):
+            raise ValueError(f"step features must be [R, C] for {len(ids)} track ids, got {list(features.shape)}")
+        order = np.argsort(ids, kind="stable")
+        if len(ids) > 1 and not (np.diff(ids[order]) > 0).all():
+            raise ValueError("step features name a track twice")
+        entry = self._entries[-1]
+        entry.step_ids, entry.steps = ids[order], features.detach()[torch.as_tensor(order, device=features.device)]
+
+    def steps_of(self, track_ids: torch.Tensor, valid: torch.Tensor) -> torch.Tensor | None:
+        """The kept step features of trajectories assembled over this bank: ``[R, n, C_s]`` for ``[R]`` track ids
+        and their ``[R, n]`` valid steps (step ``n - 1`` the newest frame, right-aligned as assembly does), zero
+        at invalid steps; None when a frame the steps cover kept none.
+
+        Raises:
+            ValueError: if a valid step's track has no kept feature in its frame (its features were kept for
+                other trajectories than the ones assembled now).
+        """
+        self._need_frames()
+        R, n = valid.shape
+        entries = list(self._entries)[max(0, len(self._entries) - n):]
+        if any(e.steps is None for e in entries):
+            return None
+        ids = track_ids.detach().cpu().numpy().astype(np.int64)
+        ok = valid.detach().cpu().numpy()
+        table = torch.cat([e.steps for e in entries])
+        table = torch.cat([table, table.new_zeros(1, table.shape[1])])  # the last row: zeros for invalid steps
+        row = np.full((R, n), len(table) - 1, dtype=np.int64)
+        start = 0
+        for step, e in zip(range(n - len(entries), n), entries):
+            pos = np.searchsorted(e.step_ids, ids).clip(max=max(len(e.step_ids) - 1, 0))
+            found = (e.step_ids[pos] == ids) if len(e.step_ids) else np.zeros(R, dtype=bool)
+            want = ok[:, step]
+            if (want & ~found).any():
+                raise ValueError(f"the frame at {e.tracks.time} s kept no step feature of track "
+                                 f"{int(ids[want & ~found][0])}, a valid step of an assembled trajectory")
+            row[want, step] = start + pos[want]
+            start += len(e.step_ids)
+        return table[torch.as_tensor(row, device=table.device)]
 
     def _check(self, frame: BankFrame) -> None:
         device = frame.global_bev.device

@@ -240,3 +240,33 @@ def test_streaming_keeps_each_frames_radar_pillar_map(model_cfg_ds):
             torch.testing.assert_close(a, b)
         compared += traj.num_trajectories
     assert compared > 0
+
+
+def test_streaming_reads_earlier_steps_from_the_bank_and_equals_computing_every_step(model_cfg_ds, monkeypatch):
+    """Each frame's stage 2 runs the branches on the current step alone and reads the earlier steps from the bank
+    (kept by their own frames); the detections equal those of computing every step from the history crops, and
+    the bank's kept rows equal the per-step features of the whole trajectories."""
+    from m3det.tracking.memory_bank import MemoryBank
+
+    model, cfg, ds = model_cfg_ds
+    clip = ds.clips()[0]
+    n = cfg.model.stage2.num_frames
+    model.reset()
+    kept, history_steps = [], 0
+    for f in clip.frame_ids:
+        kept.append(model.step(ds.read(f)))
+        bank = model.bank
+        traj = assemble_trajectories(bank, cfg.tracking, n)
+        crops = model.stage2.crop(traj, bank.global_maps(), bank.local_maps())
+        with torch.no_grad():
+            full = model.stage2.step_features(traj, crops, pillar_map=bank.radar_maps())
+        torch.testing.assert_close(bank.steps_of(traj.track_id, traj.ref_valid), full, rtol=1e-6, atol=1e-6)
+        history_steps += int(traj.ref_valid[:, :-1].sum())
+    assert history_steps > 0  # earlier steps were read back, not only current ones
+    monkeypatch.setattr(MemoryBank, "steps_of", lambda self, ids, valid: None)  # every step from its crops
+    model.reset()
+    again = [model.step(ds.read(f)) for f in clip.frame_ids]
+    for a, b in zip(kept, again):
+        assert a.scores.shape == b.scores.shape
+        torch.testing.assert_close(a.boxes, b.boxes, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(a.scores, b.scores, rtol=1e-5, atol=1e-6)

@@ -225,3 +225,32 @@ def test_bank_assembly_and_crop_read_each_steps_own_frame_through_the_ring():
         # (x - 0) / 0.32 for x = 2.05 + 0.3 k: 6.41, 7.34, 8.28, 9.22, 10.16, 11.09; row (0.1 + 3.2) / 0.32 = 10.31
         cols = [6, 7, 8, 9, 10, 11]
         assert traj.ref_index[0, 3 - held:].tolist() == [[10, c] for c in cols[k + 1 - held:k + 1]]
+
+
+def test_kept_step_features_are_read_back_by_track_id_at_each_steps_frame():
+    """Frame k keeps feature 10 * id + k for its tracks (given in any order); an assembled trajectory's valid step
+    reads its own frame's row, invalid steps and steps before the history read zeros."""
+    bank = MemoryBank(3, max_gap_s=0.5)
+    kept = {0: [4, 2], 1: [2, 4, 7], 2: [9, 2, 7], 3: [7, 2]}  # the tracks each frame's stage 2 ran on
+    for k, ids in kept.items():
+        bank.push(frame(0.1 * k, k))
+        feats = torch.tensor([[10.0 * i + k, -1.0] for i in ids])
+        bank.keep_steps(torch.tensor(ids), feats)
+        if k == 1:  # two frames held, n = 3: step 0 is before the history
+            got = bank.steps_of(torch.tensor([2, 4]), torch.tensor([[True, True, True], [True, False, True]]))
+            assert got[:, :, 0].tolist() == [[0.0, 20.0, 21.0], [0.0, 0.0, 41.0]]
+            assert got[0, 1:, 1].tolist() == [-1.0, -1.0] and got[0, 0, 1] == 0
+    got = bank.steps_of(torch.tensor([2, 7]), torch.tensor([[True, True, True], [True, False, True]]))
+    assert got[:, :, 0].tolist() == [[21.0, 22.0, 23.0], [71.0, 0.0, 73.0]]
+    # a valid step whose track its frame did not keep is refused, naming the frame and the track
+    with pytest.raises(ValueError, match=r"0\.1.* s kept no step feature of track 9"):
+        bank.steps_of(torch.tensor([9]), torch.tensor([[True, True, True]]))
+    with pytest.raises(ValueError, match="twice"):
+        bank.keep_steps(torch.tensor([3, 3]), torch.zeros(2, 2))
+    # a held frame without kept features: None (the caller computes every step itself)
+    bank.push(frame(0.4, 4))
+    assert bank.steps_of(torch.tensor([2]), torch.tensor([[True, True, True]])) is None
+    bank.reset()
+    bank.push(frame(0.5, 5))
+    bank.keep_steps(torch.zeros(0, dtype=torch.long), torch.zeros(0, 2))
+    assert bank.steps_of(torch.zeros(0, dtype=torch.long), torch.zeros(0, 3, dtype=torch.bool)).shape == (0, 3, 2)

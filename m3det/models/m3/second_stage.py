@@ -77,9 +77,11 @@ class SecondStage(nn.Module):
                                  self.cfg.crop_expansion, candidates=multi)
 
     # ----------------------------------------------------------------------------------------- forward
-    def temporal_features(self, traj: TrajectoryBatch, crops: TrajectoryCrops, radar: HistoryRadar | None = None,
-                          pillar_map: torch.Tensor | None = None) -> list[torch.Tensor]:
-        """``[F_S^L, F_S^G]`` (those of the enabled branches), each ``[R, C_g]``.
+    def step_features(self, traj: TrajectoryBatch, crops: TrajectoryCrops, radar: HistoryRadar | None = None,
+                      pillar_map: torch.Tensor | None = None) -> torch.Tensor:
+        """The enabled branches' per-step aggregates ``[F_A^L, F_A^G]`` side by side: ``[R, n, K * C_g]`` (K
+        branches, LGA first), zero at invalid steps. Each step reads only its own frame's crops, so a step's value
+        does not depend on the other steps (streaming keeps it; :meth:`aggregate` combines them).
 
         Args:
             radar: the history frames' radar points (the radar-aware encoder's input), or
@@ -89,8 +91,7 @@ class SecondStage(nn.Module):
         if self.lga is not None:
             if crops.ref_window is None:
                 raise ValueError("LGA needs TrajectoryCrops.ref_window (crop with the F_L maps)")
-            a_l = self.lga(crops.ref_global, crops.ref_window, traj.ref_valid)  # [R, n, C_g]
-            out.append(self.mstr_local(a_l, traj.time_offset, traj.ref_valid))
+            out.append(self.lga(crops.ref_global, crops.ref_window, traj.ref_valid))  # [R, n, C_g]
         if self.goa is not None:
             multi = self.cfg.multi_hypothesis
             index, valid = candidate_set(traj, multi)  # [R, n, M', 2], [R, n, M']
@@ -103,22 +104,36 @@ class SecondStage(nn.Module):
                     pillar_map = self.radar_encoder.pillar_map(radar)
                 f_r = self.radar_encoder.at_cells(pillar_map, traj.batch_index[:, None, None],
                                                   traj.history_slot[:, :, None], index)
-            a_g = self.goa(feats, index, valid, f_r)  # [R, n, C_g]
-            out.append(self.mstr_global(a_g, traj.time_offset, traj.ref_valid))
-        return out
+            out.append(self.goa(feats, index, valid, f_r))  # [R, n, C_g]
+        return torch.cat(out, dim=-1)
 
-    def forward(self, current_global: torch.Tensor, traj: TrajectoryBatch, crops: TrajectoryCrops,
+    def aggregate(self, steps: torch.Tensor, traj: TrajectoryBatch) -> list[torch.Tensor]:
+        """MSTR over the steps of :meth:`step_features`' ``[R, n, K * C_g]``: ``[F_S^L, F_S^G]``, each ``[R, C_g]``."""
+        mstr = [m for m in (self.mstr_local, self.mstr_global) if m is not None]
+        return [m(x, traj.time_offset, traj.ref_valid) for m, x in zip(mstr, steps.split(self.channels, dim=-1))]
+
+    def temporal_features(self, traj: TrajectoryBatch, crops: TrajectoryCrops, radar: HistoryRadar | None = None,
+                          pillar_map: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """``[F_S^L, F_S^G]`` (those of the enabled branches), each ``[R, C_g]``; arguments as
+        :meth:`step_features`."""
+        return self.aggregate(self.step_features(traj, crops, radar, pillar_map), traj)
+
+    def forward(self, current_global: torch.Tensor, traj: TrajectoryBatch, crops: TrajectoryCrops | None,
                 radar: HistoryRadar | None = None, base: HeadPredictions | None = None,
-                pillar_map: torch.Tensor | None = None) -> HeadPredictions:
+                pillar_map: torch.Tensor | None = None, steps: torch.Tensor | None = None) -> HeadPredictions:
         """``[B, C, H, W]`` F_G,t of the current frames, their trajectories and history crops -> head predictions.
 
         Args:
             base: this head's predictions on ``current_global`` itself (streaming with stage 1's head frozen: stage
                 1's own). With ``fusion_scope: tracks`` the fused map is F_G,t outside the touched cells, so the
                 head then re-runs only on those cells and ``base`` gives the rest.
-            pillar_map: as in :meth:`temporal_features`.
+            pillar_map: as in :meth:`step_features`.
+            steps: :meth:`step_features` of ``traj`` already at hand (streaming: each frame's kept in the memory
+                bank), instead of ``crops``.
         """
-        temporal = self.temporal_features(traj, crops, radar, pillar_map)
+        if steps is None:
+            steps = self.step_features(traj, crops, radar, pillar_map)
+        temporal = self.aggregate(steps, traj)
         if base is not None and self.fusion.scope == "tracks":
             target, value = self.fusion.at_cells(current_global, temporal, traj)
             return self.head.at_cells(value, target, base)
