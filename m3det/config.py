@@ -505,6 +505,14 @@ class CacheConfig(_Strict):
     the frozen stage 1 recomputes it during stage-2 training. The history crops are stored either way."""
     dtype: Literal["float16", "float32"] = "float16"
     """Storage type of the stored features (crops, F_G); they are read back as float32."""
+    camera_dropout: float = Field(0.0, ge=0, le=1)
+    """Stage-2 training data only: this fraction of the cached frames gets an all-black camera image before stage 1
+    and the tracker see it (each frame chosen by a hash of ``camera_dropout_seed``, its clip and id, as
+    ``data.camera_dropout`` chooses). On its own training frames a camera + radar stage 1 misses far less than on
+    unseen ones, so stage 2 would rarely learn to carry an object its current frame lacks; the blacked-out frames
+    are real stage-1 failures. Validation and streaming are not affected (``data.camera_dropout`` is the
+    evaluation-time test); no effect without a camera branch."""
+    camera_dropout_seed: int = 0
 
 
 # ------------------------------------------------------------------------------------------- config
@@ -519,6 +527,10 @@ class Config(_Strict):
 
     @model_validator(mode="after")
     def _cross(self) -> "Config":
+        if self.cache.camera_dropout > 0 and self.data.camera_dropout > 0:
+            raise ValueError("cache.camera_dropout and data.camera_dropout are both set: the cache's frames would be "
+                             "blacked out by two rules; set one (cache.* for stage-2 training data, data.* to test "
+                             "an evaluation)")
         names = [a.name for a in self.model.head.anchors]
         if names != self.data.classes:
             raise ValueError(f"model.head.anchors names {names} must equal data.classes {self.data.classes} in order")

@@ -213,6 +213,16 @@ def shard_clips(clips: list[tuple[str, list[str]]], world_size: int) -> list[lis
     return [[c for i, c in enumerate(clips) if owner[i] == r] for r in range(world_size)]
 
 
+def cache_pipeline_config(cfg: Config) -> Config:
+    """The config of the pipeline the cache's frames go through: ``cfg`` with ``cache.camera_dropout`` (and its
+    seed) as the pipeline's camera dropout (the config validator refuses both dropouts at once)."""
+    c = cfg.cache
+    if c.camera_dropout <= 0:
+        return cfg
+    data = cfg.data.model_copy(update={"camera_dropout": c.camera_dropout, "camera_dropout_seed": c.camera_dropout_seed})
+    return cfg.model_copy(update={"data": data})
+
+
 class _Builder:
     """One rank's share of a build."""
 
@@ -221,7 +231,7 @@ class _Builder:
         self.stage1, self.ds, self.cfg, self.root, self.device = stage1, ds, cfg, root, device
         self.tracker_input = tracker_input
         self.progress, self.rank = progress, rank
-        self.pipeline = Pipeline(cfg, train=False)
+        self.pipeline = Pipeline(cache_pipeline_config(cfg), train=False)
         self.dtype = DTYPES[cfg.cache.dtype]
         s2 = cfg.model.stage2
         self.windows = s2.use_lga

@@ -208,3 +208,34 @@ def test_the_cache_refuses_what_it_does_not_hold(world, caches, tmp_path):
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(DataError, match="unreadable cache frame"):
         Stage2Cache(broken).load(fid)
+
+
+def test_cache_camera_dropout_caches_the_chosen_frames_as_seen_with_a_black_image(world, caches, tmp_path):
+    """``cache.camera_dropout``: the frames its hash picks are cached as stage 1 sees them with an all-black image
+    (F_G equal to stage 1 on that input), the others as without the setting; training then validates without it."""
+    from m3det.data.pipeline import Pipeline, camera_dropped, collate
+
+    plain, _, ds = caches[True]
+    cfg = stage2_cfg("cache.full_maps=true", "cache.camera_dropout=0.5", "cache.camera_dropout_seed=3")
+    stage1 = restore_model(cfg, world.stage1, CPU).model
+    build_cache(stage1, ds, ds.frame_ids("train"), cfg, tmp_path / "drop", CPU, progress=False, split="train")
+    dropped = Stage2Cache(tmp_path / "drop")
+    pipe = Pipeline(cfg, train=False)
+    assert cfg.data.camera_dropout == 0 and not pipe.cfg.data.camera_dropout  # the evaluation pipeline: no dropout
+    picked = 0
+    for fid in ds.frame_ids("train"):
+        frame = ds.read(fid)
+        got = dropped.load(fid).global_bev
+        if camera_dropped(frame, 0.5, 3):
+            picked += 1
+            black = frame.replace(image=np.zeros_like(frame.image), labels=None)
+            with torch.no_grad():
+                want = stage1(collate([pipe(black)]), decode=False).global_bev[0]
+            assert torch.equal(got, want), fid
+            assert not torch.equal(got, plain.load(fid).global_bev)
+        else:
+            assert torch.equal(got, plain.load(fid).global_bev), fid
+    assert 0 < picked < len(ds.frame_ids("train"))
+    dropped.check_compatible(stage2_cfg("cache.full_maps=true"))  # a training config without the setting fits
+    with pytest.raises(ConfigError, match="both set"):
+        stage2_cfg("cache.camera_dropout=0.5", "data.camera_dropout=0.2")
