@@ -253,6 +253,7 @@ class M3Detector(nn.Module):
                 from m3det.engine.stage2_data import shuffle_generator, shuffle_history
 
                 traj, crops = shuffle_history(traj, crops, shuffle_generator(self.cfg.training.seed, frame.frame_id))
+                now = traj
         with t("stage 2"):
             base = output.predictions if self.shares_head() else None
             steps = self.stage2.step_features(now, crops, pillar_map=st.bank.radar_maps())

@@ -270,3 +270,29 @@ def test_streaming_reads_earlier_steps_from_the_bank_and_equals_computing_every_
         assert a.scores.shape == b.scores.shape
         torch.testing.assert_close(a.boxes, b.boxes, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(a.scores, b.scores, rtol=1e-5, atol=1e-6)
+
+
+def test_control_c_streams_stage2_on_the_shuffled_history(world, monkeypatch):
+    """Control (c) in streaming: each frame's stage 2 runs on the shuffled trajectories and their crops (every
+    step from the crops; nothing is read back from the bank), the same shuffle training draws."""
+    from m3det.engine.stage2_data import shuffle_generator, shuffle_history
+    from m3det.tracking.memory_bank import MemoryBank
+
+    model, cfg = restore_stage2(world, "model.stage2.control_shuffle_history=true")
+    ds = open_dataset(world.data, cfg, load_images=True)
+    monkeypatch.setattr(MemoryBank, "steps_of", lambda *a: pytest.fail("control (c) read kept steps"))
+    model.eval()
+    model.reset()
+    compared = 0
+    for fid in ds.clips()[0].frame_ids:
+        frame = ds.read(fid)
+        dets, batch, out = model.step_outputs(frame)
+        bank = model.bank
+        traj = assemble_trajectories(bank, cfg.tracking, cfg.model.stage2.num_frames)
+        crops = model.stage2.crop(traj, bank.global_maps(), bank.local_maps())
+        traj, crops = shuffle_history(traj, crops, shuffle_generator(cfg.training.seed, frame.frame_id))
+        with torch.no_grad():
+            want = model.stage2.detect(model.stage2(out.global_bev, traj, crops, pillar_map=bank.radar_maps()))
+        assert torch.equal(dets.scores, want.scores) and torch.equal(dets.boxes, want.boxes)
+        compared += traj.num_trajectories
+    assert compared > 0
