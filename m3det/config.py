@@ -527,10 +527,6 @@ class Config(_Strict):
 
     @model_validator(mode="after")
     def _cross(self) -> "Config":
-        if self.cache.camera_dropout > 0 and self.data.camera_dropout > 0:
-            raise ValueError("cache.camera_dropout and data.camera_dropout are both set: the cache's frames would be "
-                             "blacked out by two rules; set one (cache.* for stage-2 training data, data.* to test "
-                             "an evaluation)")
         names = [a.name for a in self.model.head.anchors]
         if names != self.data.classes:
             raise ValueError(f"model.head.anchors names {names} must equal data.classes {self.data.classes} in order")

@@ -215,10 +215,19 @@ def shard_clips(clips: list[tuple[str, list[str]]], world_size: int) -> list[lis
 
 def cache_pipeline_config(cfg: Config) -> Config:
     """The config of the pipeline the cache's frames go through: ``cfg`` with ``cache.camera_dropout`` (and its
-    seed) as the pipeline's camera dropout (the config validator refuses both dropouts at once)."""
+    seed) as the pipeline's camera dropout.
+
+    Raises:
+        ConfigError: if ``data.camera_dropout`` is set too (two rules for the same frames; the cached records and
+            the run's validation would disagree on which frames lose the camera).
+    """
     c = cfg.cache
     if c.camera_dropout <= 0:
         return cfg
+    if cfg.data.camera_dropout > 0:
+        raise ConfigError(f"cache.camera_dropout ({c.camera_dropout}) and data.camera_dropout "
+                          f"({cfg.data.camera_dropout}) are both set: set one (cache.* blacks out stage-2 training "
+                          f"frames, data.* tests an evaluation)")
     data = cfg.data.model_copy(update={"camera_dropout": c.camera_dropout, "camera_dropout_seed": c.camera_dropout_seed})
     return cfg.model_copy(update={"data": data})
 
@@ -321,6 +330,7 @@ def build_cache(stage1: torch.nn.Module, ds, frame_ids: Sequence[str], cfg: Conf
     ctx = ctx or D.DistContext(0, 1, 0, device, None)
     root = Path(out_dir)
     t0 = time.perf_counter()
+    cache_pipeline_config(cfg)  # a refused dropout setting: before anything is written
     if ctx.is_main:
         if (root / MANIFEST).is_file() and not overwrite:
             raise ConfigError(f"--out {root}: already holds a stage-2 cache; choose another folder or --overwrite")

@@ -237,5 +237,7 @@ def test_cache_camera_dropout_caches_the_chosen_frames_as_seen_with_a_black_imag
             assert torch.equal(got, plain.load(fid).global_bev), fid
     assert 0 < picked < len(ds.frame_ids("train"))
     dropped.check_compatible(stage2_cfg("cache.full_maps=true"))  # a training config without the setting fits
+    both = stage2_cfg("cache.camera_dropout=0.5", "data.camera_dropout=0.2")  # valid: an evaluation may use data.*
     with pytest.raises(ConfigError, match="both set"):
-        stage2_cfg("cache.camera_dropout=0.5", "data.camera_dropout=0.2")
+        build_cache(stage1, ds, ds.frame_ids("train"), both, tmp_path / "both", CPU, progress=False, split="train")
+    assert not (tmp_path / "both").exists()
