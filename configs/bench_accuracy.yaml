@@ -7,7 +7,7 @@ vod:
   preset: synthetic
   synth: {clips: 12, frames: 80}
   detectors: [camera_radar, radar_only]
-  overrides:                         # the recipe of docs/BENCHMARKS.md "Stage 2 vs stage 1", session 7
+  overrides:                         # the recipe of docs/BENCHMARKS.md "Stage 2 vs stage 1", session 8
     - training.num_threads=1
     - training.epochs=12               # stage 1: the preset's 12 epochs, as the tables' stage-1 checkpoints (those were
     - training.val_every=6             #   validated at 4, 8, 12; best at 12); its best.pt builds the cache
@@ -16,6 +16,7 @@ vod:
     - tracking.max_age=4                   # benchmark keeps its recipe if the preset changes
     - model.stage2.fusion_scope=tracks
     - model.head.tracker_score_threshold=0.1
+    - cache.camera_dropout=0.3
 tj4d:
   preset: tj4d
   # TJ4DRadSet's protocol has no pixel-height filter, so the small 640 x 400 PNG suffices (PNGs decode in full)

@@ -49,3 +49,6 @@ training:
   lr: 0.002
 cache:
   full_maps: true                    # dense F_G is 96 x 80 x 80 (1.2 MB a frame in fp16): stored
+  camera_dropout: 0.3                # 30 % of the stage-2 training frames with a black image: real stage-1 misses
+                                     # to learn from (BENCHMARKS, "Stage 2 vs stage 1", session 8: camera + radar
+                                     # 33.92 -> 34.77); validation is unaffected; no effect on radar only

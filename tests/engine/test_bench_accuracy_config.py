@@ -16,6 +16,7 @@ def test_shipped_benchmark_runs_validate():
     assert (cfg.tracking.birth_score_threshold, cfg.tracking.max_age) == (0.1, 4)
     assert cfg.model.stage2.fusion_scope == "tracks"
     assert cfg.model.head.tracker_score_threshold == 0.1
+    assert cfg.cache.camera_dropout == 0.3 and cfg.data.camera_dropout == 0  # training frames only
     assert (cfg.training.epochs, cfg.training.val_every, cfg.training.stage2_epochs) == (12, 6, 6)
 
 
