@@ -513,6 +513,10 @@ class CacheConfig(_Strict):
     are real stage-1 failures. Validation and streaming are not affected (``data.camera_dropout`` is the
     evaluation-time test); no effect without a camera branch."""
     camera_dropout_seed: int = 0
+    point_dropout: float = Field(0.0, ge=0, lt=1)
+    """Stage-2 training data only, like ``camera_dropout``: each radar point of each cached frame is dropped with
+    this probability (a generator seeded by ``camera_dropout_seed``, the clip and the frame id) before stage 1,
+    the tracker and the cached points (the radar-aware encoder's input) see the frame."""
 
 
 # ------------------------------------------------------------------------------------------- config

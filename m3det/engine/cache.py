@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -232,6 +233,17 @@ def cache_pipeline_config(cfg: Config) -> Config:
     return cfg.model_copy(update={"data": data})
 
 
+def drop_points(frame: Frame, cache_cfg) -> Frame:
+    """``frame`` without the radar points ``cache.point_dropout`` drops (each with that probability; the draw is
+    seeded by ``cache.camera_dropout_seed``, the clip and the frame id, so a rebuild drops the same points)."""
+    p = cache_cfg.point_dropout
+    if p <= 0:
+        return frame
+    seed = zlib.crc32(f"{cache_cfg.camera_dropout_seed}/{frame.clip}/{frame.frame_id}".encode())
+    keep = np.random.default_rng(seed).random(len(frame.points)) >= p
+    return frame.replace(points=frame.points[keep])
+
+
 class _Builder:
     """One rank's share of a build."""
 
@@ -252,7 +264,7 @@ class _Builder:
         good = []
         for fid in fids:
             try:
-                frame = black_image_if_missing(self.ds.read(fid), self.cfg)
+                frame = drop_points(black_image_if_missing(self.ds.read(fid), self.cfg), self.cfg.cache)
                 good.append((frame, self.pipeline(frame)))
             except DataError as exc:
                 self.skip.handle([(fid, exc.path, exc.problem)])

@@ -241,3 +241,30 @@ def test_cache_camera_dropout_caches_the_chosen_frames_as_seen_with_a_black_imag
     with pytest.raises(ConfigError, match="both set"):
         build_cache(stage1, ds, ds.frame_ids("train"), both, tmp_path / "both", CPU, progress=False, split="train")
     assert not (tmp_path / "both").exists()
+
+
+def test_cache_point_dropout_caches_each_frame_with_a_seeded_share_of_its_points(world, caches, tmp_path):
+    """``cache.point_dropout``: every cached frame holds the points its seeded draw keeps (about 1 - p of them, the
+    same on a rebuild), and stage 1 saw exactly those (the records differ from the plain cache's)."""
+    from m3det.data.pipeline import Pipeline
+    from m3det.engine.cache import drop_points
+
+    plain, _, ds = caches[True]
+    pipe = Pipeline(stage2_cfg(), train=False)
+    cfg = stage2_cfg("cache.full_maps=true", "cache.point_dropout=0.4")
+    stage1 = restore_model(cfg, world.stage1, CPU).model
+    for name in ("a", "b"):
+        build_cache(stage1, ds, ds.frame_ids("train"), cfg, tmp_path / name, CPU, progress=False, split="train")
+    a, b = Stage2Cache(tmp_path / "a"), Stage2Cache(tmp_path / "b")
+    kept = total = 0
+    for fid in ds.frame_ids("train"):
+        got, full = a.load(fid), plain.load(fid)
+        assert torch.equal(got.points, b.load(fid).points) and torch.equal(got.global_bev, b.load(fid).global_bev)
+        # the points the pipeline makes of the frame with the dropped points removed (FoV and range filters after)
+        assert torch.equal(got.points, pipe(drop_points(ds.read(fid), cfg.cache)).points)
+        kept += len(got.points)
+        total += len(full.points)
+        assert not torch.equal(got.global_bev, full.global_bev)
+    assert 0.5 < kept / total < 0.7  # p = 0.4
+    first = ds.read(ds.frame_ids("train")[0])
+    assert drop_points(first, stage2_cfg().cache) is first  # p = 0: the frame itself
