@@ -46,7 +46,7 @@ import yaml
 from tqdm import tqdm
 
 from m3det import config as config_mod
-from m3det.config import Config
+from m3det.config import CacheConfig, Config
 from m3det.data.pipeline import Pipeline, Sample, collate
 from m3det.engine import distributed as D
 from m3det.engine.checkpoint import read_checkpoint, save_checkpoint
@@ -229,11 +229,12 @@ def cache_pipeline_config(cfg: Config) -> Config:
         raise ConfigError(f"cache.camera_dropout ({c.camera_dropout}) and data.camera_dropout "
                           f"({cfg.data.camera_dropout}) are both set: set one (cache.* blacks out stage-2 training "
                           f"frames, data.* tests an evaluation)")
-    data = cfg.data.model_copy(update={"camera_dropout": c.camera_dropout, "camera_dropout_seed": c.camera_dropout_seed})
+    data = cfg.data.model_copy(update={"camera_dropout": c.camera_dropout,
+                                       "camera_dropout_seed": c.camera_dropout_seed})
     return cfg.model_copy(update={"data": data})
 
 
-def drop_points(frame: Frame, cache_cfg) -> Frame:
+def drop_points(frame: Frame, cache_cfg: CacheConfig) -> Frame:
     """``frame`` without the radar points ``cache.point_dropout`` drops (each with that probability; the draw is
     seeded by ``cache.camera_dropout_seed``, the clip and the frame id, so a rebuild drops the same points)."""
     p = cache_cfg.point_dropout
