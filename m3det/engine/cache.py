@@ -245,6 +245,13 @@ def drop_points(frame: Frame, cache_cfg: CacheConfig) -> Frame:
     return frame.replace(points=frame.points[keep])
 
 
+def read_cache_frame(ds, frame_id: str, cfg: Config) -> Frame:
+    """A frame as the cache builder gives it to stage 1 and the tracker: a black image where the camera branch
+    needs one it lacks, and the radar points ``cache.point_dropout`` keeps (the image dropout is the pipeline's,
+    :func:`cache_pipeline_config`)."""
+    return drop_points(black_image_if_missing(ds.read(frame_id), cfg), cfg.cache)
+
+
 class _Builder:
     """One rank's share of a build."""
 
@@ -265,7 +272,7 @@ class _Builder:
         good = []
         for fid in fids:
             try:
-                frame = drop_points(black_image_if_missing(self.ds.read(fid), self.cfg), self.cfg.cache)
+                frame = read_cache_frame(self.ds, fid, self.cfg)
                 good.append((frame, self.pipeline(frame)))
             except DataError as exc:
                 self.skip.handle([(fid, exc.path, exc.problem)])

@@ -431,8 +431,15 @@ class Stage2Graph(_Graph):
         H, W = m.fusion.grid.shape
         canvases = [scatter_rows(v[x["fusion_track"]], x["fusion_cell"], B * H * W).view(B, H, W, -1)
                     .permute(0, 3, 1, 2) for v in temporal]
-        out = m.fusion.norm(m.fusion.conv(torch.cat([*canvases, current], dim=1)))
+        inputs = [*canvases, current] if m.fusion.current_input else canvases
+        out = m.fusion.norm(m.fusion.conv(torch.cat(inputs, dim=1)))
         fused = torch.relu(current + out if m.fusion.residual else out)
+        if m.fusion.scope == "tracks":  # the block only within the kernel's reach of a written cell (eval BN)
+            written = scatter_rows(torch.ones_like(x["fusion_cell"], dtype=current.dtype)[:, None], x["fusion_cell"],
+                                   B * H * W).view(B, 1, H, W)
+            k = m.fusion.conv.kernel_size[0]
+            reach = nn.functional.max_pool2d(written, k, stride=1, padding=k // 2) > 0
+            fused = torch.where(reach, fused, current)
         pred = m.head(fused)
         return pred.cls_logits, pred.box_deltas, pred.dir_logits, *temporal
 

@@ -29,7 +29,7 @@ from torch.utils.data import Dataset
 
 from m3det.config import Config
 from m3det.data.pipeline import Pipeline, Sample, collate, pad_targets
-from m3det.engine.cache import CachedFrame, Stage2Cache
+from m3det.engine.cache import CachedFrame, Stage2Cache, cache_pipeline_config, read_cache_frame
 from m3det.engine.frames import LoadedBatch, LoadedItem
 from m3det.errors import DataError
 from m3det.models.m3.fusion import footprint_cells
@@ -273,7 +273,10 @@ class Stage2Dataset(Dataset):
         self.windows = s2.use_lga
         _, H, W = cache.manifest["global_shape"]
         self.grid_shape = (int(H), int(W))
-        self.pipeline = None if cache.full_maps else Pipeline(cfg, train=False)
+        # Without full maps the current F_G is recomputed from the frame as the cache's builder saw it (its camera
+        # and point dropouts: the cache's own settings, whatever the training config says of them).
+        self.frame_cfg = cfg.model_copy(update={"cache": cache.config.cache})
+        self.pipeline = None if cache.full_maps else Pipeline(cache_pipeline_config(self.frame_cfg), train=False)
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -299,7 +302,7 @@ class Stage2Dataset(Dataset):
         point_slot = torch.cat([torch.full((len(f.points),), k, dtype=torch.int64) for k, f in zip(slots, frames)])
         frame_sample = None
         if self.pipeline is not None:
-            frame_sample = self.pipeline(self.ds.read(fid).replace(labels=None))
+            frame_sample = self.pipeline(read_cache_frame(self.ds, fid, self.frame_cfg).replace(labels=None))
         features = tuple(self.cache.manifest["point_features"])
         return Stage2Sample(fid, traj, crops, points, point_slot, self.num_frames, features, cur.gt_boxes,
                             cur.gt_labels, cur.global_bev, frame_sample)

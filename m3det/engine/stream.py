@@ -14,11 +14,13 @@ one checkpoint) and its online loop. Per frame, :meth:`M3Detector.step`:
    steps are read back from the frames that kept them (each was its frame's current step), then MSTR, the
    fusion and the head run on the current F_G.
 
-History frames are never run through stage 1 again, nor through stage 2's per-step branches.
+History frames are never run through stage 1 again, nor (but for control (c), which reads other tracks' steps)
+through stage 2's per-step branches.
 :class:`StreamPredict` runs a split (``m3det eval``, validation, ``m3det infer``) through this loop, clip by clip
 in time order (:func:`stream_order`).
 The stage-2 cache (:mod:`m3det.engine.cache`) runs steps 1-3 with the same :class:`ClipTracker` and
-:func:`starts_new_clip`, so training sees the records streaming makes.
+:func:`starts_new_clip`, so training sees the records streaming makes (on the frames that ``cache.camera_dropout``
+and ``cache.point_dropout`` degrade, those of the degraded frame, on purpose).
 """
 
 from __future__ import annotations

@@ -221,7 +221,6 @@ def test_cache_camera_dropout_caches_the_chosen_frames_as_seen_with_a_black_imag
     build_cache(stage1, ds, ds.frame_ids("train"), cfg, tmp_path / "drop", CPU, progress=False, split="train")
     dropped = Stage2Cache(tmp_path / "drop")
     pipe = Pipeline(cfg, train=False)
-    assert cfg.data.camera_dropout == 0 and not pipe.cfg.data.camera_dropout  # the evaluation pipeline: no dropout
     picked = 0
     for fid in ds.frame_ids("train"):
         frame = ds.read(fid)
@@ -268,3 +267,24 @@ def test_cache_point_dropout_caches_each_frame_with_a_seeded_share_of_its_points
     assert 0.5 < kept / total < 0.7  # p = 0.4
     first = ds.read(ds.frame_ids("train")[0])
     assert drop_points(first, stage2_cfg().cache) is first  # p = 0: the frame itself
+
+
+def test_without_full_maps_training_recomputes_the_current_frame_as_the_cache_saw_it(world, tmp_path):
+    """A cache without full maps: stage-2 training recomputes F_G,t from the frame, with the cache's camera and
+    point dropouts (a black image where it was dropped, the cached points), not from the intact frame."""
+    from m3det.data.pipeline import camera_dropped
+
+    cfg = stage2_cfg("cache.full_maps=false", "cache.camera_dropout=0.5", "cache.point_dropout=0.3")
+    stage1 = restore_model(cfg, world.stage1, CPU).model
+    ds = open_dataset(world.data, cfg, load_images=True)
+    build_cache(stage1, ds, ds.frame_ids("train"), cfg, tmp_path / "c", CPU, progress=False, split="train")
+    cache = Stage2Cache(tmp_path / "c")
+    data = Stage2Dataset(cache, cache.frame_ids, stage2_cfg("cache.full_maps=false"), ds)  # the run's config
+    black = 0
+    for i, fid in enumerate(cache.frame_ids):
+        got = data.sample(i).frame_sample
+        dropped = camera_dropped(ds.read(fid), 0.5, 0)
+        black += dropped
+        assert bool((got.image == got.image[..., :1, :1]).all()) == dropped, fid  # black: one value per channel
+        assert torch.equal(got.points, cache.load(fid).points), fid
+    assert 0 < black < len(cache.frame_ids)

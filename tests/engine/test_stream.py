@@ -251,10 +251,16 @@ def test_streaming_reads_earlier_steps_from_the_bank_and_equals_computing_every_
     model, cfg, ds = model_cfg_ds
     clip = ds.clips()[0]
     n = cfg.model.stage2.num_frames
+    steps_seen = []  # the step count of every per-step branch call while streaming
+    run_steps = model.stage2.step_features
+    monkeypatch.setattr(model.stage2, "step_features",
+                        lambda traj, *a, **k: steps_seen.append(traj.num_steps) or run_steps(traj, *a, **k))
     model.reset()
     kept, history_steps = [], 0
     for f in clip.frame_ids:
+        steps_seen.clear()
         kept.append(model.step(ds.read(f)))
+        assert steps_seen == [1], steps_seen  # the current step only
         bank = model.bank
         traj = assemble_trajectories(bank, cfg.tracking, n)
         crops = model.stage2.crop(traj, bank.global_maps(), bank.local_maps())
@@ -274,7 +280,7 @@ def test_streaming_reads_earlier_steps_from_the_bank_and_equals_computing_every_
 
 def test_control_c_streams_stage2_on_the_shuffled_history(world, monkeypatch):
     """Control (c) in streaming: each frame's stage 2 runs on the shuffled trajectories and their crops (every
-    step from the crops; nothing is read back from the bank), the same shuffle training draws."""
+    step from the crops; nothing is read back from the bank), shuffled by the frame's own seeded generator."""
     from m3det.engine.stage2_data import shuffle_generator, shuffle_history
     from m3det.tracking.memory_bank import MemoryBank
 
@@ -283,16 +289,17 @@ def test_control_c_streams_stage2_on_the_shuffled_history(world, monkeypatch):
     monkeypatch.setattr(MemoryBank, "steps_of", lambda *a: pytest.fail("control (c) read kept steps"))
     model.eval()
     model.reset()
-    compared = 0
+    compared = shuffled = 0
     for fid in ds.clips()[0].frame_ids:
         frame = ds.read(fid)
         dets, batch, out = model.step_outputs(frame)
         bank = model.bank
         traj = assemble_trajectories(bank, cfg.tracking, cfg.model.stage2.num_frames)
         crops = model.stage2.crop(traj, bank.global_maps(), bank.local_maps())
-        traj, crops = shuffle_history(traj, crops, shuffle_generator(cfg.training.seed, frame.frame_id))
+        moved, crops = shuffle_history(traj, crops, shuffle_generator(cfg.training.seed, frame.frame_id))
+        shuffled += int(not torch.equal(moved.ref_index, traj.ref_index))
         with torch.no_grad():
-            want = model.stage2.detect(model.stage2(out.global_bev, traj, crops, pillar_map=bank.radar_maps()))
+            want = model.stage2.detect(model.stage2(out.global_bev, moved, crops, pillar_map=bank.radar_maps()))
         assert torch.equal(dets.scores, want.scores) and torch.equal(dets.boxes, want.boxes)
         compared += traj.num_trajectories
-    assert compared > 0
+    assert compared > 0 and shuffled > 0  # some frame's history really moved

@@ -236,3 +236,22 @@ def test_missing_onnx_is_one_line(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err
     assert code == 2 and len(err.splitlines()) == 1
     assert "needs the onnx and onnxruntime packages" in err and "pip install 'm3det[export]'" in err
+
+
+@pytest.mark.parametrize("switch", ["model.stage2.fusion_scope=tracks", "model.stage2.fusion_current=false"])
+def test_stage2_fusion_options_export(tmp_path, switch):
+    """The fusion only near the tracks (the synthetic preset's scope) and the fusion without F_G,t in its
+    concatenation export as the model computes them (trained-looking weights: the residual block is not zero)."""
+    from m3det.engine.export import export_stage
+
+    cfg = config.load("tiny", ["model.stage2.mstr_heads=2", switch])
+    torch.manual_seed(0)
+    m3 = M3Detector(cfg)
+    perturbed(m3.stage1, 1)
+    perturbed(m3.stage2, 2)
+    ckpt = save_checkpoint(tmp_path / "s2.pt", {"stage": "stage2", "model": m3.state_dict(),
+                                                "config": config.dump(cfg)})
+    for fmt in ("onnx", "torchscript"):
+        report = export_stage(cfg, "stage2", fmt, tmp_path / f"s2.{fmt}", checkpoint=ckpt)
+        assert report.ok, (fmt, report.max_abs_diff)
+        assert report.max_abs_diff["cls_logits"] <= TOL
