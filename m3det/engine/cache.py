@@ -245,6 +245,12 @@ def drop_points(frame: Frame, cache_cfg: CacheConfig) -> Frame:
     return frame.replace(points=frame.points[keep])
 
 
+def cache_pipeline(cfg: Config) -> Pipeline:
+    """The evaluation pipeline the cache's frames go through (with ``cache.camera_dropout``); the builder and,
+    without full maps, stage-2 training (recomputing F_G,t) both use it on :func:`read_cache_frame`'s frames."""
+    return Pipeline(cache_pipeline_config(cfg), train=False)
+
+
 def read_cache_frame(ds, frame_id: str, cfg: Config) -> Frame:
     """A frame as the cache builder gives it to stage 1 and the tracker: a black image where the camera branch
     needs one it lacks, and the radar points ``cache.point_dropout`` keeps (the image dropout is the pipeline's,
@@ -260,7 +266,7 @@ class _Builder:
         self.stage1, self.ds, self.cfg, self.root, self.device = stage1, ds, cfg, root, device
         self.tracker_input = tracker_input
         self.progress, self.rank = progress, rank
-        self.pipeline = Pipeline(cache_pipeline_config(cfg), train=False)
+        self.pipeline = cache_pipeline(cfg)
         self.dtype = DTYPES[cfg.cache.dtype]
         s2 = cfg.model.stage2
         self.windows = s2.use_lga

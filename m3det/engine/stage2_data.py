@@ -28,8 +28,8 @@ import torch
 from torch.utils.data import Dataset
 
 from m3det.config import Config
-from m3det.data.pipeline import Pipeline, Sample, collate, pad_targets
-from m3det.engine.cache import CachedFrame, Stage2Cache, cache_pipeline_config, read_cache_frame
+from m3det.data.pipeline import Sample, collate, pad_targets
+from m3det.engine.cache import CachedFrame, Stage2Cache, cache_pipeline, read_cache_frame
 from m3det.engine.frames import LoadedBatch, LoadedItem
 from m3det.errors import DataError
 from m3det.models.m3.fusion import footprint_cells
@@ -276,7 +276,7 @@ class Stage2Dataset(Dataset):
         # Without full maps the current F_G is recomputed from the frame as the cache's builder saw it (its camera
         # and point dropouts: the cache's own settings, whatever the training config says of them).
         self.frame_cfg = cfg.model_copy(update={"cache": cache.config.cache})
-        self.pipeline = None if cache.full_maps else Pipeline(cache_pipeline_config(self.frame_cfg), train=False)
+        self.pipeline = None if cache.full_maps else cache_pipeline(self.frame_cfg)
         self.epoch = 0
 
     def __len__(self) -> int:
