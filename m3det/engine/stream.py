@@ -143,6 +143,9 @@ class _Stream:
     pipeline: Pipeline
     tracker: ClipTracker
     bank: MemoryBank
+    shares_head: bool
+    """:meth:`M3Detector.shares_head` when the stream started: the weights stay frozen while it lasts (the bank's
+    kept step features assume it too), so the comparison is made once per stream, not per frame."""
     missing_images: int = 0
     """Frames given without an image that streamed on with a black one (``data.stream_missing_image: black``)."""
 
@@ -199,8 +202,10 @@ class M3Detector(nn.Module):
 
     # ----------------------------------------------------------------------------------------- streaming
     def reset(self) -> None:
-        """Forget the stream: the next :meth:`step` starts a clip (empty bank, fresh tracker)."""
-        self._stream = _Stream(Pipeline(self.cfg, train=False), ClipTracker(self.cfg), MemoryBank.from_config(self.cfg))
+        """Forget the stream: the next :meth:`step` starts a clip (empty bank, fresh tracker). Call it after
+        changing the weights: a stream assumes them frozen."""
+        self._stream = _Stream(Pipeline(self.cfg, train=False), ClipTracker(self.cfg), MemoryBank.from_config(self.cfg),
+                               self.shares_head())
 
     @property
     def bank(self) -> MemoryBank | None:
@@ -250,16 +255,21 @@ class M3Detector(nn.Module):
             # Each earlier step was some frame's current step, computed then and kept in the bank: only the
             # current step is cropped and run through the branches (control (c) reads other tracks' steps).
             keep = not self.cfg.model.stage2.control_shuffle_history
-            now = traj.steps(slice(-1, None)) if keep else traj
-            crops = self.stage2.crop(now, st.bank.global_maps(), st.bank.local_maps())
-            if not keep:  # control (c): see m3det.engine.stage2_data
+            if keep:  # the current step reads the newest frame's maps alone, slot 0 of their one-slot views
+                now = traj.steps(slice(-1, None))
+                now = replace(now, history_slot=torch.zeros_like(now.history_slot))
+                global_maps, local_maps, radar_maps = st.bank.newest_maps()
+            else:  # control (c): see m3det.engine.stage2_data
+                now, global_maps, local_maps, radar_maps = traj, st.bank.global_maps(), st.bank.local_maps(), None
+            crops = self.stage2.crop(now, global_maps, local_maps)
+            if not keep:
                 from m3det.engine.stage2_data import shuffle_generator, shuffle_history
 
                 traj, crops = shuffle_history(traj, crops, shuffle_generator(self.cfg.training.seed, frame.frame_id))
-                now = traj
+                now, radar_maps = traj, st.bank.radar_maps()
         with t("stage 2"):
-            base = output.predictions if self.shares_head() else None
-            steps = self.stage2.step_features(now, crops, pillar_map=st.bank.radar_maps())
+            base = output.predictions if st.shares_head else None
+            steps = self.stage2.step_features(now, crops, pillar_map=radar_maps)
             if keep:
                 st.bank.keep_steps(traj.track_id, steps[:, 0])
                 steps = st.bank.steps_of(traj.track_id, traj.ref_valid)

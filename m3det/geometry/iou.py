@@ -40,6 +40,7 @@ __all__ = [
     "iou_3d",
     "giou_3d",
     "giou_3d_aligned",
+    "giou_3d_pairs",
     "nearest_bev_iou",
     "rotated_nms",
     "batched_rotated_nms",
@@ -227,38 +228,40 @@ def _pair_hull_area(pts: Tensor) -> Tensor:
     is no hull vertex (a hull vertex has both neighbours strictly on one side of a line through it), so such
     vertices go, pass after pass, until all turns are left: the hull. A handful of passes (each costs the same for
     the whole batch, unlike a point-by-point chain); the decisions use detached coordinates, the shoelace area
-    is differentiable.
+    is differentiable. The ring lives in flat ``[P * K]`` arrays with flat neighbour indexes (one index_select a
+    lookup, the cheapest gather on a CPU).
     """
-    K = pts.shape[1]
+    P, K = pts.shape[:2]
     rel = pts - pts.mean(1, keepdim=True)
     flat = rel.detach()
     by_radius = flat.norm(dim=-1).argsort(dim=1, descending=True, stable=True)
     angle = torch.atan2(flat[..., 1], flat[..., 0]).gather(1, by_radius)
     order = by_radius.gather(1, angle.argsort(dim=1, stable=True))
-    ring = flat.gather(1, order[..., None].expand(-1, -1, 2))
+    base = torch.arange(P, device=pts.device)[:, None] * K
+    order = (order + base).reshape(-1)  # flat slot of each ring position
+    x, y = (flat[..., i].reshape(-1).index_select(0, order) for i in (0, 1))  # [P * K] in ring order
     # equal points have equal angles and radii, so they sit side by side in the ring: keep the first of each run
-    alive = torch.ones_like(ring[..., 0], dtype=torch.bool)
-    alive[:, 1:] = (ring[:, 1:] != ring[:, :-1]).any(-1)
-
-    def at(x: Tensor, idx: Tensor) -> Tensor:
-        return x.gather(1, idx[..., None].expand(-1, -1, 2))
-
-    prev, nxt = _cyclic_neighbours(alive)
+    alive = torch.ones(P, K, dtype=torch.bool, device=pts.device)
+    xk, yk = x.view(P, K), y.view(P, K)
+    alive[:, 1:] = (xk[:, 1:] != xk[:, :-1]) | (yk[:, 1:] != yk[:, :-1])
+    prev, nxt = (i.add(base).reshape(-1) for i in _cyclic_neighbours(alive))
+    alive = alive.reshape(-1)
     for _ in range(K):
-        turn = _cross(ring - at(ring, prev), at(ring, nxt) - ring)
+        xp, yp, xn, yn = x.index_select(0, prev), y.index_select(0, prev), x.index_select(0, nxt), y.index_select(0, nxt)
+        turn = (x - xp) * (yn - y) - (y - yp) * (xn - x)
         not_left = alive & (turn <= 0)
         # Not two neighbours in one pass: of two near-duplicate corners rounding may make both turns non-left,
         # and exactly one of them must stay; the next pass looks again.
-        drop = not_left & ~not_left.gather(1, prev)
+        drop = not_left & ~not_left.index_select(0, prev)
         if not bool(drop.any()):
             break
         alive = alive & ~drop
         # unlink the dropped slots: their neighbours stay (never two neighbours), so one hop skips each
-        prev, nxt = (torch.where(drop.gather(1, prev), prev.gather(1, prev), prev),
-                     torch.where(drop.gather(1, nxt), nxt.gather(1, nxt), nxt))
-    ring = at(rel, order)
-    terms = _cross(ring, at(ring, nxt))
-    return 0.5 * torch.where(alive, terms, torch.zeros_like(terms)).sum(1)
+        prev, nxt = (torch.where(drop.index_select(0, i), i.index_select(0, i), i) for i in (prev, nxt))
+    ring = rel.reshape(P * K, 2).index_select(0, order)  # differentiable coordinates in ring order
+    nb = ring.index_select(0, nxt)
+    terms = ring[:, 0] * nb[:, 1] - ring[:, 1] * nb[:, 0]
+    return 0.5 * torch.where(alive, terms, torch.zeros_like(terms)).view(P, K).sum(1)
 
 
 def _hull_of_pair(ca: Tensor, cb: Tensor) -> Tensor:
@@ -373,24 +376,39 @@ def giou_3d_aligned(a: Tensor, b: Tensor) -> Tensor:
     """
     _check_3d(a, "giou_3d_aligned")
     _check_3d(b, "giou_3d_aligned")
-    _check_pair(a, b, "giou_3d_aligned")
     if len(a) != len(b):
         raise ValueError(f"giou_3d_aligned: a and b must have the same length, got {len(a)} and {len(b)}")
-    _check_positive_dims(a, "giou_3d_aligned")
-    _check_positive_dims(b, "giou_3d_aligned")
-    if len(a) == 0:
-        return a.new_zeros(0)
     idx = torch.arange(len(a), device=a.device)
-    xa, ya, la, wa, _ = _bev_params(a, "giou_3d_aligned")
-    xb, yb, lb, wb, _ = _bev_params(b, "giou_3d_aligned")
-    near = idx[_circles_meet(xa - xb, ya - yb, _circumradius(la, wa), _circumradius(lb, wb))]
-    corners = _pair_corners(a, b, "giou_3d_aligned")
-    inter_bev = a.new_zeros(len(a))
+    return giou_3d_pairs(a, b, idx, idx)
+
+
+def giou_3d_pairs(a: Tensor, b: Tensor, ia: Tensor, ib: Tensor) -> Tensor:
+    """GIoU-3D of the pairs ``(a[ia], b[ib])``: ``[N, 7]``, ``[M, 7]`` boxes and ``[P]`` int64 indexes -> ``[P]``,
+    the entries of :func:`giou_3d` at those pairs. Each box's corners are computed once, however many pairs it is
+    in (a tracker compares every detection with every track of its class).
+
+    Raises:
+        ValueError: as :func:`giou_3d`.
+    """
+    name = "giou_3d_pairs"
+    _check_3d(a, name)
+    _check_3d(b, name)
+    _check_pair(a, b, name)
+    _check_positive_dims(a, name)
+    _check_positive_dims(b, name)
+    if len(ia) == 0:
+        return a.new_zeros(0)
+    xa, ya, la, wa, _ = _bev_params(a, name)
+    xb, yb, lb, wb, _ = _bev_params(b, name)
+    near = torch.nonzero(_circles_meet(xa[ia] - xb[ib], ya[ia] - yb[ib], _circumradius(la, wa)[ia],
+                                       _circumradius(lb, wb)[ib])).squeeze(1)
+    corners = _pair_corners(a, b, name)
+    inter_bev = a.new_zeros(len(ia))
     if len(near):
-        inter_bev = inter_bev.index_put((near,), _over_pairs(_pair_intersection, a, b, near, near,
-                                                             "giou_3d_aligned", corners))
-    hull = _over_pairs(_hull_of_pair, a, b, idx, idx, "giou_3d_aligned", corners)
-    return _giou_from_parts(a, b, inter_bev, hull)
+        inter_bev = inter_bev.index_put((near,), _over_pairs(_pair_intersection, a, b, ia[near], ib[near], name,
+                                                             corners))
+    hull = _over_pairs(_hull_of_pair, a, b, ia, ib, name, corners)
+    return _giou_from_parts(a[ia], b[ib], inter_bev, hull)
 
 
 def _limit_period(angle: Tensor, offset: float, period: float) -> Tensor:

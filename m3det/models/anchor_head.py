@@ -172,7 +172,7 @@ class AnchorHead(nn.Module):
         thr = cfg.tracker_score_threshold if score_threshold is None else score_threshold
         pred = _float32(pred)
         anchors = self.flat_anchors()
-        scores, labels = torch.sigmoid(pred.cls_logits).max(dim=-1)
+        scores, labels = _max_over_classes(torch.sigmoid(pred.cls_logits))
         parts = []
         for b in range(scores.shape[0]):
             keep = torch.nonzero(scores[b] >= thr).squeeze(1)
@@ -184,3 +184,14 @@ class AnchorHead(nn.Module):
                                     bev_index=self.grid.clamped_cell_of(bx[:, 0], bx[:, 1]),
                                     batch_index=torch.full_like(lb, b)))
         return Detections.cat(parts)
+
+
+def _max_over_classes(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``torch.max(x, dim=-1)`` of ``[..., K]`` class scores, K small: the first class wins a tie. A reduction over
+    a last axis of 3 runs element by element on a CPU; K - 1 whole-tensor comparisons are several times faster."""
+    cols = x.unbind(-1)
+    best, label = cols[0], torch.zeros_like(cols[0], dtype=torch.int64)
+    for k, col in enumerate(cols[1:], 1):
+        better = col > best
+        best, label = torch.where(better, col, best), torch.where(better, k, label)
+    return best, label

@@ -52,14 +52,16 @@ def giou_matrix(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
 def giou_pairs(boxes_a: np.ndarray, boxes_b: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
     """``[P]`` GIoU-3D of the pairs ``(boxes_a[ia], boxes_b[ib])``: the entries of :func:`giou_matrix` at those
     pairs, bit for bit, in one batched call (however many blocks the pairs come from)."""
-    from m3det.geometry.iou import giou_3d_aligned
+    from m3det.geometry.iou import giou_3d_pairs
 
     if len(ia) == 0:
         return np.zeros(0)
-    a = np.ascontiguousarray(np.asarray(boxes_a, dtype=np.float64).reshape(-1, 7)[ia])
-    b = np.ascontiguousarray(np.asarray(boxes_b, dtype=np.float64).reshape(-1, 7)[ib])
-    out = giou_3d_aligned(torch.from_numpy(a), torch.from_numpy(b))
-    return out.detach().cpu().numpy().astype(np.float64)
+    a = np.ascontiguousarray(np.asarray(boxes_a, dtype=np.float64).reshape(-1, 7))
+    b = np.ascontiguousarray(np.asarray(boxes_b, dtype=np.float64).reshape(-1, 7))
+    with torch.inference_mode():  # plain arrays in and out: no autograd bookkeeping per op
+        out = giou_3d_pairs(torch.from_numpy(a), torch.from_numpy(b), torch.as_tensor(ia, dtype=torch.int64),
+                            torch.as_tensor(ib, dtype=torch.int64))
+    return out.numpy().astype(np.float64)
 
 
 def hungarian_match(giou: np.ndarray, thr_low: float, gating: str = "hungarian_then_threshold") -> np.ndarray:

@@ -5,10 +5,13 @@ encoder's pillar map can be computed once per frame and kept instead, ``radar_ma
 their ``I_BEV``, the tracker's :class:`~m3det.tracking.records.FrameTracks`, its pose and time. Pushing into a
 full bank drops the oldest frame.
 
-The maps live in ring buffers ``[1, n, C, H, W]`` allocated on the first push: frame ``k`` of a clip (0-based)
-goes to slot ``k mod n``. A frame's maps are copied once, into their slot; nothing is stacked per step, the bank
-never holds more than n frames of maps, and the assembled trajectories' ``history_slot`` points into these
-buffers directly. The variable-size parts (points, detections, records) of a dropped frame are released with it.
+Frame ``k`` of a clip (0-based) takes ring slot ``k mod n``, and the assembled trajectories' ``history_slot``
+points into ring buffers ``[1, n, C, H, W]``. A pushed frame's maps are held as given (the bank never writes to
+them, and the caller must not either) and copied into their slot only when a ring buffer is read
+(:meth:`MemoryBank.global_maps` and the like), once per frame: streaming, which keeps each frame's stage-2 step
+features, reads only the newest frame's maps (:meth:`MemoryBank.newest_maps`) and copies nothing. The buffers are
+allocated on the first read and reused; the bank never holds more than n frames of maps. The variable-size parts
+(points, detections, records) of a dropped frame are released with it.
 
 A clip boundary is an explicit :meth:`MemoryBank.reset`; a frame more than ``data.max_gap_s`` after the newest
 one (the gap that also splits clips when a dataset is read), or earlier than it, resets the bank before it is
@@ -90,6 +93,8 @@ class _Entry:
     detections: Detections
     pose: np.ndarray | None
     has_radar_map: bool
+    pending: dict[str, torch.Tensor]
+    """The frame's maps by kind (``global``, ``local``, ``radar``) not yet copied into their ring slot."""
     step_ids: np.ndarray | None = None
     """``[R_k]`` int64 ascending track ids of the kept stage-2 step features (:meth:`MemoryBank.keep_steps`)."""
     steps: torch.Tensor | None = None
@@ -112,6 +117,7 @@ class MemoryBank:
         self.capacity = int(capacity)
         self.max_gap_s = float(max_gap_s)
         self._maps: dict[str, torch.Tensor | None] = {"global": None, "local": None, "radar": None}
+        self._specs: dict[str, tuple] = {}  # (shape, dtype, device) of the held frames' maps, by kind
         self._point_features: tuple[str, ...] | None = None
         self.reset()
 
@@ -146,11 +152,10 @@ class MemoryBank:
             self.reset()
         self._check(frame)
         slot = (self._entries[-1].slot + 1) % self.capacity if self._entries else 0
-        with torch.no_grad():
-            self._write("global", slot, frame.global_bev)
-            self._write("local", slot, frame.local_bev)
-            if frame.radar_map is not None:
-                self._write("radar", slot, frame.radar_map)
+        pending = {"global": frame.global_bev.detach(), "local": frame.local_bev.detach()}
+        if frame.radar_map is not None:
+            pending["radar"] = frame.radar_map.detach()
+        self._specs.update({k: (tuple(v.shape), v.dtype, v.device) for k, v in pending.items()})
         d = frame.detections
         dets = Detections(d.boxes.detach(), d.scores.detach(), d.labels.detach(), d.bev_index.detach(),
                           d.batch_index.detach())
@@ -158,7 +163,7 @@ class MemoryBank:
         self._point_features = tuple(frame.point_features)
         # a full deque drops its oldest entry, whose slot is the one just overwritten
         self._entries.append(_Entry(slot, frame.tracks, frame.points.detach(), dets, pose,
-                                    frame.radar_map is not None))
+                                    frame.radar_map is not None, pending))
         return restarted
 
     def keep_steps(self, track_ids: torch.Tensor, features: torch.Tensor) -> None:
@@ -222,12 +227,12 @@ class MemoryBank:
         if tuple(frame.point_features) != self._point_features:
             raise ValueError(f"frame's point features {tuple(frame.point_features)} differ from the bank's "
                              f"{self._point_features}")
-        # checked before anything is written: a refused frame leaves the held ones intact
+        # checked before anything is kept: a refused frame leaves the held ones intact
         for kind, value in (("global", frame.global_bev), ("local", frame.local_bev), ("radar", frame.radar_map)):
-            buf = self._maps[kind]
-            if value is not None and buf is not None and not _fits(buf, value):
+            spec = self._specs.get(kind)
+            if value is not None and spec is not None and (tuple(value.shape), value.dtype, value.device) != spec:
                 raise ValueError(f"{kind} map {value.dtype} {list(value.shape)} on {value.device} differs from the "
-                                 f"bank's {buf.dtype} {list(buf.shape[2:])} on {buf.device}; reset() first")
+                                 f"bank's {spec[1]} {list(spec[0])} on {spec[2]}; reset() first")
 
     def _write(self, kind: str, slot: int, value: torch.Tensor) -> None:
         """Copy one frame's ``[C, H, W]`` map into ring buffer ``kind`` at ``slot``, allocating it if needed."""
@@ -237,7 +242,16 @@ class MemoryBank:
             with torch.inference_mode(False):
                 buf = torch.zeros((1, self.capacity, *value.shape), dtype=value.dtype, device=value.device)
             self._maps[kind] = buf
-        buf[0, slot].copy_(value.detach())
+        with torch.no_grad():
+            buf[0, slot].copy_(value)
+
+    def _ring(self, kind: str) -> torch.Tensor:
+        """Ring buffer ``kind`` with every held frame's map in its slot (the ones not copied yet are copied now)."""
+        for e in self._entries:
+            value = e.pending.pop(kind, None)
+            if value is not None:
+                self._write(kind, e.slot, value)
+        return self._maps[kind]
 
     # ------------------------------------------------------------------------------------- TrackHistory
     def __len__(self) -> int:
@@ -255,9 +269,9 @@ class MemoryBank:
 
     @property
     def device(self) -> torch.device:
-        """Device of the maps (CPU before the first push)."""
-        buf = self._maps["global"]
-        return torch.device("cpu") if buf is None else buf.device
+        """Device of the maps (that of the last frame pushed since the last reset; CPU before any)."""
+        spec = self._specs.get("global")
+        return torch.device("cpu") if spec is None else spec[2]
 
     # ------------------------------------------------------------------------------------------- reading
     @property
@@ -284,19 +298,32 @@ class MemoryBank:
     def global_maps(self) -> torch.Tensor:
         """``[1, n, C, H, W]`` F_G ring buffer (slots in :attr:`slots`); read-only, valid until the next push."""
         self._need_frames()
-        return self._maps["global"]
+        return self._ring("global")
 
     def local_maps(self) -> torch.Tensor:
         """``[1, n, C_l, 2H, 2W]`` F_L ring buffer, as :meth:`global_maps`."""
         self._need_frames()
-        return self._maps["local"]
+        return self._ring("local")
 
     def radar_maps(self) -> torch.Tensor | None:
         """``[1, n, C_r, H, W]`` kept radar-aware pillar maps, or None unless every held frame has one."""
         self._need_frames()
         if not all(e.has_radar_map for e in self._entries):
             return None
-        return self._maps["radar"]
+        return self._ring("radar")
+
+    def newest_maps(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The newest frame's F_G, F_L and radar-aware pillar map (None if it has none) as one-slot histories
+        ``[1, 1, C, H, W]``: what trajectories read at their current step once ``history_slot`` is 0 there. Views,
+        no copy; read-only, valid until the next push."""
+        self._need_frames()
+        e = self._entries[-1]
+
+        def newest(kind: str) -> torch.Tensor:
+            value = e.pending.get(kind)
+            return value[None, None] if value is not None else self._maps[kind][:, e.slot:e.slot + 1]
+
+        return newest("global"), newest("local"), newest("radar") if e.has_radar_map else None
 
     def history_radar(self) -> HistoryRadar:
         """The held frames' radar points for stage 2's radar-aware encoder (``point_frame`` = the frame's slot)."""

@@ -27,6 +27,7 @@ from m3det.geometry.iou import (
     bev_iou,
     giou_3d,
     giou_3d_aligned,
+    giou_3d_pairs,
     iou_3d,
     nearest_bev_iou,
     rotated_nms,
@@ -204,6 +205,11 @@ def test_iou_3d_and_giou_3d_match_oracles(pairs):
     np.testing.assert_allclose(giou, ref_matrix(ref_giou, a, b), rtol=0, atol=ABS_TOL)
     np.testing.assert_allclose(giou_3d(t64(b), t64(a)).numpy(), giou.T, rtol=0, atol=1e-9)
     np.testing.assert_allclose(giou_3d_aligned(t64(a), t64(b)).numpy(), np.diag(giou), rtol=0, atol=1e-12)
+    # any pairs, a box in several of them: the matrix's entries there, bit for bit (the tracker's association)
+    ia, ib = np.meshgrid(np.arange(len(a)), np.arange(len(b)), indexing="ij")
+    ia, ib = np.r_[ia.ravel(), 0, 0], np.r_[ib.ravel(), len(b) - 1, len(b) - 1]
+    pairs_giou = giou_3d_pairs(t64(a), t64(b), torch.as_tensor(ia), torch.as_tensor(ib)).numpy()
+    assert np.array_equal(pairs_giou, giou[ia, ib])
     # G15: GIoU lies in (-1, 1] and never exceeds IoU.
     assert (giou > -1).all() and (giou <= 1 + 1e-12).all()
     assert (giou <= iou + 1e-12).all()
@@ -365,6 +371,8 @@ def test_empty_inputs():
     assert giou_3d(one, empty).shape == (1, 0)
     assert iou_3d(empty, empty).shape == (0, 0)
     assert giou_3d_aligned(empty, empty).shape == (0,)
+    none = torch.zeros(0, dtype=torch.int64)
+    assert giou_3d_pairs(t64([CUBE]), t64([CUBE]), none, none).shape == (0,)
     assert rotated_nms(empty, torch.zeros(0, dtype=F64), 0.5).shape == (0,)
 
 

@@ -139,3 +139,17 @@ def test_detect_threshold_argument_and_above():
     assert len(head.detect(pred, score_threshold=0.6)) == 0
     d = head.detect(pred, score_threshold=0.5)
     assert len(d) > 0 and len(d.above(0.51)) == 0 and len(d.above(0.5)) == len(d)
+
+
+@pytest.mark.parametrize("classes", [1, 2, 3, 5])
+def test_max_over_classes_is_torch_max_with_the_first_class_winning_ties(classes):
+    from m3det.models.anchor_head import _max_over_classes
+
+    torch.manual_seed(classes)
+    x = torch.rand(2, 300, classes)
+    x[0, :50] = 0.5  # every class tied
+    x[1, :50, -1] = x[1, :50, 0]  # first and last tied
+    values, labels = _max_over_classes(x)
+    ref = x.max(dim=-1)
+    assert torch.equal(values, ref.values) and torch.equal(labels, ref.indices)
+    assert (labels[0, :50] == 0).all()

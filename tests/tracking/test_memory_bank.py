@@ -66,6 +66,31 @@ def test_fifo_keeps_the_last_n_frames_oldest_first_in_ring_slots():
     assert [r.time for r in bank.records] == pytest.approx([0.2, 0.3, 0.4])
 
 
+def test_maps_are_held_as_pushed_and_copied_into_the_ring_once_when_it_is_read():
+    """Streaming reads only the newest frame (:meth:`MemoryBank.newest_maps`: views of the pushed maps, slot 0
+    of a one-slot history); the ring is filled on its first read, each frame once, whatever was read between."""
+    bank = MemoryBank(3, max_gap_s=0.5)
+    frames = [frame(0.1 * k, k, radar=True) for k in range(5)]
+    for k, f in enumerate(frames):
+        bank.push(f)
+        g, l, r = bank.newest_maps()
+        assert g.shape == (1, 1, 4, 3, 3) and l.shape == (1, 1, 2, 6, 6) and r.shape == (1, 1, 3, 3, 3)
+        if k < 2:  # nothing copied yet: the very tensors pushed
+            assert g.data_ptr() == f.global_bev.data_ptr() and l.data_ptr() == f.local_bev.data_ptr()
+            assert bank._maps["global"] is None
+        if k == 2:
+            ring = bank.global_maps()
+            assert all(torch.all(ring[0, s] == v) for s, v in zip(bank.slots, (0, 1, 2)))
+            g, _, _ = bank.newest_maps()  # now read from the ring
+            assert g.data_ptr() == ring[0, 2].data_ptr() and torch.all(g == 2)
+    ring, local, radar = bank.global_maps(), bank.local_maps(), bank.radar_maps()
+    for value, slot in zip((2, 3, 4), bank.slots):
+        assert torch.all(ring[0, slot] == value) and torch.all(local[0, slot] == value)
+        assert torch.all(radar[0, slot] == value)
+    assert torch.all(bank.newest_maps()[0] == 4)
+    assert all(not f.global_bev.ne(k).any() for k, f in enumerate(frames))  # the pushed maps were never written
+
+
 def test_memory_is_bounded_and_dropped_frames_are_freed():
     bank = MemoryBank(2, max_gap_s=0.5)
     first = frame(0.0, 0)

@@ -271,9 +271,11 @@ def sparse_conv(feats: torch.Tensor, cell: torch.Tensor, weight: torch.Tensor, s
     ok = (i_row >= 0) & (i_row < H) & (i_col >= 0) & (i_col < W)
     src = lookup[((tb[:, None, None] * H + i_row.clamp(0, H - 1)) * W + i_col.clamp(0, W - 1))]
     src = torch.where(ok, src, torch.full_like(src, len(feats))).flatten(1)  # [Q, k * k]
-    taps = (feats @ weight.permute(1, 2, 3, 0).reshape(c_in, k * k * c_out)).view(len(feats), k * k, c_out)
-    taps = torch.cat([taps, taps.new_zeros(1, k * k, c_out)])  # [N + 1, k * k, C_out]
-    value = taps[src, torch.arange(k * k, device=device)].sum(1)  # [Q, C_out]
+    taps = feats @ weight.permute(1, 2, 3, 0).reshape(c_in, k * k * c_out)  # [N, k * k * C_out]
+    taps = torch.cat([taps, taps.new_zeros(1, k * k * c_out)]).view((len(feats) + 1) * k * k, c_out)
+    # output cell q sums the rows src[q, tap] * k * k + tap of the [N + 1, k * k] tap table (one bag per cell,
+    # in tap order): no [Q, k * k, C_out] intermediate
+    value = F.embedding_bag(src * (k * k) + torch.arange(k * k, device=device), taps, mode="sum")  # [Q, C_out]
     return target, value
 
 

@@ -5,6 +5,8 @@ Per trajectory, over its n steps (one attention sequence per trajectory, so obje
     X = F_s + p_t                        p_t = TimeEncoding(time offset)      [R, n, C]
     F_S = mean over valid steps of (X + MHA(X, X, X, key_padding_mask = invalid steps))   -> [R, C]
 
+(computed as mean(X) + W_o mean(heads) + b_o: :meth:`MSTR._mean_attention`).
+
 The time encoding is a small MLP of the step's time offset in seconds (Linear 1 -> C, ReLU, Linear C -> C).
 Invalid steps are neither attended to nor averaged; a trajectory without any valid step gives zeros. With
 ``use_mstr: false`` the module is the plain mean of the valid steps (no time encoding, no attention).
@@ -63,7 +65,26 @@ class MSTR(nn.Module):
             return x.new_zeros(0, x.shape[-1])
         t = torch.where(valid, time_offset, time_offset.new_zeros(()))
         x = x + self.time(t).to(x.dtype)
-        # A trajectory without valid steps would mask every key (NaN): let it attend to all; its mean is 0 anyway.
+        return masked_mean(x, valid) + self._mean_attention(x, valid)
+
+    def _mean_attention(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """``[R, C]`` the mean over the valid steps of ``MHA(X, X, X)`` (keys: the valid steps), 0 where none is.
+
+        The output projection is affine and the mean linear, so the mean is taken first: the mean attention
+        weight of each key over the valid queries weighs its value once, and ``W_o`` projects one vector a
+        trajectory instead of n (the module's weights and result; n times fewer products after the softmax).
+        """
+        a = self.attention
+        R, n, C = x.shape
+        h = a.num_heads
+        d = C // h
+        q, k, v = torch.nn.functional.linear(x, a.in_proj_weight, a.in_proj_bias).view(R, n, 3, h, d).unbind(2)
+        # n is a handful of frames: broadcast products beat a batched matmul of R * h tiny matrices
+        scores = (q[:, :, None] * k[:, None]).sum(-1) * d**-0.5  # [R, n_query, n_key, h]
+        # A trajectory without valid steps would mask every key (NaN): let it attend to all; its weight is 0 below.
         ignore = ~valid & valid.any(dim=1, keepdim=True)
-        attn, _ = self.attention(x, x, x, key_padding_mask=ignore, need_weights=False)
-        return masked_mean(x + attn, valid)
+        scores = scores.masked_fill(ignore[:, None, :, None], float("-inf"))
+        w = valid.to(x.dtype) / valid.sum(1, keepdim=True).clamp(min=1).to(x.dtype)  # [R, n] query weights
+        key_weight = (scores.softmax(2) * w[:, :, None, None]).sum(1)  # [R, n_key, h]
+        heads = (key_weight[..., None] * v).sum(1).reshape(R, C)  # [R, h, d] -> [R, C]
+        return torch.nn.functional.linear(heads, a.out_proj.weight, a.out_proj.bias) * valid.any(1, keepdim=True)
