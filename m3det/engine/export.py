@@ -34,10 +34,9 @@ from __future__ import annotations
 import io
 import math
 import warnings
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -531,28 +530,12 @@ def stage2_example(cfg: Config, model: SecondStage, seed: int, batch_size: int, 
 
 
 # ------------------------------------------------------------------------------------------- write / run
-@contextmanager
-def _plain_attention() -> Iterator[None]:
-    """Keep ``nn.MultiheadAttention`` off its fused inference kernel while tracing: with an even number of heads
-    in eval mode it calls ``aten::_native_multi_head_attention``, which has no ONNX export."""
-    mha = getattr(torch.backends, "mha", None)
-    if mha is None or not hasattr(mha, "set_fastpath_enabled"):
-        yield
-        return
-    before = mha.get_fastpath_enabled()
-    mha.set_fastpath_enabled(False)
-    try:
-        yield
-    finally:
-        mha.set_fastpath_enabled(before)
-
-
 def write_graph(graph: _Graph, feeds: dict[str, torch.Tensor], fmt: str, path: str | Path) -> Path:
     """Trace ``graph`` on ``feeds`` and write it atomically to ``path`` as ONNX or TorchScript."""
     path = Path(path)
     args = graph.ordered(feeds)
     graph.eval()
-    with warnings.catch_warnings(), _plain_attention():
+    with warnings.catch_warnings():
         # Tracer warnings flag Python-side shape checks (constant for a given config) and the legacy exporter's
         # deprecation notice; the check against PyTorch on inputs of other sizes is what validates the trace.
         warnings.simplefilter("ignore")

@@ -172,6 +172,7 @@ class M3Detector(nn.Module):
 
         load_model_state(self.stage1, state, source=source)
         self.stage2.head.load_state_dict(self.stage1.head.state_dict())
+        self._stream = None  # a stream assumes the weights it started with
 
     def train(self, mode: bool = True) -> "M3Detector":
         super().train(mode)
@@ -230,7 +231,8 @@ class M3Detector(nn.Module):
     @torch.no_grad()
     def step_outputs(self, frame: Frame, timer: PartTimer | None = None) -> tuple[Detections, Batch, BaselineOutput]:
         """:meth:`step` in the model's current mode (eval for inference), also returning the frame's pipeline batch
-        and its stage-1 output. ``timer`` (``m3det bench speed``) times the step's parts."""
+        and its stage-1 output. ``timer`` (``m3det bench speed``) times the step's parts. The memory bank holds the
+        output's F_G and F_L as they are (no copy): do not modify them in place."""
         if self._stream is None:
             self.reset()
         st = self._stream

@@ -599,20 +599,36 @@ def _greedy_nms(boxes: Tensor, scores: Tensor, labels: Tensor | None, iou_thresh
     order = torch.sort(scores, descending=True, stable=True).indices
     if pre_max is not None:
         order = order[:pre_max]
+    if post_max is not None and post_max <= 0:
+        return order[:0]
     top = boxes[order]
-    over = _later_overlaps(top, iou_threshold, None if labels is None else labels[order], lazy=True)
+    if top.device.type == "cpu" and top.dtype in NMS_SHORTCUT_DTYPES:
+        # on a CPU the greedy pass and its IoUs run in compiled loops (geometry.compiled), in float64: each pair
+        # it reaches costs a clipping of two quadrilaterals, not a share of a hundred whole-batch operations
+        from m3det.geometry.compiled import greedy_nms_np
+
+        x, y, l, w, yaw = (v.detach().cpu().numpy() for v in _bev_params(top, name))
+        kept = greedy_nms_np(np.stack([x, y, l, w, yaw], 1), None if labels is None else
+                             labels[order].cpu().numpy(), iou_threshold, post_max)
+        return order[torch.from_numpy(kept)]
+    return order[_greedy_kept(top, None if labels is None else labels[order], iou_threshold, post_max)]
+
+
+def _greedy_kept(top: Tensor, labels: Tensor | None, iou_threshold: float, post_max: int | None) -> Tensor:
+    """The vectorised greedy pass (GPU, half precision): ``[K]`` positions kept among the score-ordered ``top``."""
+    over = _later_overlaps(top, iou_threshold, labels, lazy=True)
     # The greedy pass is inherently sequential; it runs on a CPU copy of the boolean matrix.
     over_np = over.cpu().numpy()
-    suppressed = np.zeros(len(order), dtype=bool)
+    suppressed = np.zeros(len(top), dtype=bool)
     keep: list[int] = []
-    for i in range(len(order)):
+    for i in range(len(top)):
         if suppressed[i]:
             continue
         keep.append(i)
         if post_max is not None and len(keep) >= post_max:
             break
         suppressed |= over_np[i]
-    return order[torch.as_tensor(keep, dtype=torch.long, device=boxes.device)]
+    return torch.as_tensor(keep, dtype=torch.long, device=top.device)
 
 
 def rotated_nms(boxes: Tensor, scores: Tensor, iou_threshold: float, pre_max: int | None = None,

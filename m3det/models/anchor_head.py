@@ -187,11 +187,12 @@ class AnchorHead(nn.Module):
 
 
 def _max_over_classes(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``torch.max(x, dim=-1)`` of ``[..., K]`` class scores, K small: the first class wins a tie. A reduction over
-    a last axis of 3 runs element by element on a CPU; K - 1 whole-tensor comparisons are several times faster."""
+    """``torch.max(x, dim=-1)`` of ``[..., K]`` class scores, K small: the first class wins a tie, a NaN wins (the
+    first one) as in ``torch.max``. A reduction over a last axis of 3 runs element by element on a CPU; K - 1
+    whole-tensor comparisons are several times faster."""
     cols = x.unbind(-1)
     best, label = cols[0], torch.zeros_like(cols[0], dtype=torch.int64)
     for k, col in enumerate(cols[1:], 1):
-        better = col > best
+        better = (col > best) | (col.isnan() & ~best.isnan())
         best, label = torch.where(better, col, best), torch.where(better, k, label)
     return best, label

@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from scipy.optimize import linear_sum_assignment
 
 __all__ = [
@@ -38,30 +37,21 @@ GIoU == giou_thr_high is not a candidate (strict), also when rounding puts the v
 
 
 def giou_matrix(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
-    """``[N, M]`` GIoU-3D between ``[N, 7]`` and ``[M, 7]`` boxes (float64 numpy; geometry's GIoU-3D)."""
-    from m3det.geometry.iou import giou_3d
-
-    a = np.ascontiguousarray(boxes_a, dtype=np.float64).reshape(-1, 7)
-    b = np.ascontiguousarray(boxes_b, dtype=np.float64).reshape(-1, 7)
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    out = giou_3d(torch.from_numpy(a), torch.from_numpy(b))
-    return out.detach().cpu().numpy().astype(np.float64)
+    """``[N, M]`` GIoU-3D between ``[N, 7]`` and ``[M, 7]`` boxes (float64 numpy; :func:`giou_pairs` over every pair)."""
+    a = np.asarray(boxes_a, dtype=np.float64).reshape(-1, 7)
+    b = np.asarray(boxes_b, dtype=np.float64).reshape(-1, 7)
+    ia, ib = np.meshgrid(np.arange(len(a)), np.arange(len(b)), indexing="ij")
+    return giou_pairs(a, b, ia.ravel(), ib.ravel()).reshape(len(a), len(b))
 
 
 def giou_pairs(boxes_a: np.ndarray, boxes_b: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
-    """``[P]`` GIoU-3D of the pairs ``(boxes_a[ia], boxes_b[ib])``: the entries of :func:`giou_matrix` at those
-    pairs, bit for bit, in one batched call (however many blocks the pairs come from)."""
-    from m3det.geometry.iou import giou_3d_pairs
+    """``[P]`` GIoU-3D of the pairs ``(boxes_a[ia], boxes_b[ib])``, in one compiled call however many class blocks
+    the pairs come from (:func:`m3det.geometry.compiled.giou_3d_pairs_np`: a frame's few hundred pairs cost
+    microseconds there, milliseconds in the vectorised torch kernel). The entries of :func:`giou_matrix` at those
+    pairs, bit for bit."""
+    from m3det.geometry.compiled import giou_3d_pairs_np
 
-    if len(ia) == 0:
-        return np.zeros(0)
-    a = np.ascontiguousarray(np.asarray(boxes_a, dtype=np.float64).reshape(-1, 7))
-    b = np.ascontiguousarray(np.asarray(boxes_b, dtype=np.float64).reshape(-1, 7))
-    with torch.inference_mode():  # plain arrays in and out: no autograd bookkeeping per op
-        out = giou_3d_pairs(torch.from_numpy(a), torch.from_numpy(b), torch.as_tensor(ia, dtype=torch.int64),
-                            torch.as_tensor(ib, dtype=torch.int64))
-    return out.numpy().astype(np.float64)
+    return giou_3d_pairs_np(boxes_a, boxes_b, ia, ib)
 
 
 def hungarian_match(giou: np.ndarray, thr_low: float, gating: str = "hungarian_then_threshold") -> np.ndarray:

@@ -85,7 +85,8 @@ def _fits(buf: torch.Tensor, value: torch.Tensor) -> bool:
 
 @dataclass
 class _Entry:
-    """What the bank keeps of a frame besides its maps (those are in the ring buffers at ``slot``)."""
+    """What the bank keeps of a frame: its maps until they are copied into the ring buffers at ``slot``
+    (``pending``), and the rest."""
 
     slot: int
     tracks: FrameTracks
@@ -269,7 +270,8 @@ class MemoryBank:
 
     @property
     def device(self) -> torch.device:
-        """Device of the maps (that of the last frame pushed since the last reset; CPU before any)."""
+        """Device of the maps: that of the last frame pushed (also after a reset, until the next push); CPU before
+        any."""
         spec = self._specs.get("global")
         return torch.device("cpu") if spec is None else spec[2]
 

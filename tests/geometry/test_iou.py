@@ -21,6 +21,7 @@ from shapely.geometry import MultiPoint, Polygon
 from shapely.geometry import box as shapely_box
 
 from m3det.geometry import iou as iou_module
+from m3det.geometry.compiled import giou_3d_pairs_np
 from m3det.geometry.iou import (
     batched_rotated_nms,
     bev_intersection_area,
@@ -210,6 +211,10 @@ def test_iou_3d_and_giou_3d_match_oracles(pairs):
     ia, ib = np.r_[ia.ravel(), 0, 0], np.r_[ib.ravel(), len(b) - 1, len(b) - 1]
     pairs_giou = giou_3d_pairs(t64(a), t64(b), torch.as_tensor(ia), torch.as_tensor(ib)).numpy()
     assert np.array_equal(pairs_giou, giou[ia, ib])
+    # the tracker's compiled kernel: the same values to float64 rounding, against the oracles too
+    compiled = giou_3d_pairs_np(a, b, ia, ib)
+    np.testing.assert_allclose(compiled, giou[ia, ib], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(compiled, ref_matrix(ref_giou, a, b)[ia, ib], rtol=0, atol=ABS_TOL)
     # G15: GIoU lies in (-1, 1] and never exceeds IoU.
     assert (giou > -1).all() and (giou <= 1 + 1e-12).all()
     assert (giou <= iou + 1e-12).all()
@@ -314,6 +319,31 @@ def test_giou_hand_cases(name, swap):
         a, b = b, a
     assert giou_3d(t64(a), t64(b)).item() == pytest.approx(expected, abs=1e-9)
     assert giou_3d_aligned(t64(a), t64(b)).item() == pytest.approx(expected, abs=1e-9)
+    assert giou_3d_pairs_np(np.array([a]), np.array([b]), [0], [0])[0] == pytest.approx(expected, abs=1e-9)
+
+
+def test_compiled_giou_on_a_tracker_sized_frame_and_its_errors():
+    """Hundreds of pairs, mostly far apart, with cars in a row (collinear edges) and copies: the torch kernel's
+    values; bad boxes and indexes are refused."""
+    rng = np.random.default_rng(0)
+    n = 60
+    boxes = np.c_[rng.uniform(0, 50, n), rng.uniform(-25, 25, n), rng.uniform(-1, 1, n), rng.uniform(0.5, 4.5, n),
+                  rng.uniform(0.5, 2, n), rng.uniform(1, 2, n), rng.uniform(-3, 3, n)]
+    boxes[:10] = [(6.0 * k, 3.0, 0.0, 4.0, 1.8, 1.5, 0.0) for k in range(10)]  # a lane of equal cars
+    boxes[10:15] = boxes[20:25]  # exact copies
+    ia, ib = (g.ravel() for g in np.meshgrid(np.arange(n), np.arange(n), indexing="ij"))
+    got = giou_3d_pairs_np(boxes, boxes, ia, ib)
+    np.testing.assert_allclose(got, giou_3d(t64(boxes), t64(boxes)).numpy().ravel(), rtol=0, atol=1e-12)
+    # neighbours in the lane (x 0 and 6): disjoint, hull = their 10 m x 1.8 m bounding box: GIoU = U / C - 1 = 8 / 10 - 1
+    assert got[1] == pytest.approx(8 / 10 - 1, abs=1e-12)
+    assert np.array_equal(giou_3d_pairs_np(boxes, boxes, [], []), np.zeros(0))
+    bad = boxes.copy()
+    bad[3, 4] = 0.0
+    assert giou_3d_pairs_np(bad, boxes, [0], [0])[0] == pytest.approx(1.0)  # only the paired boxes are checked
+    with pytest.raises(ValueError, match="l, w, h > 0"):
+        giou_3d_pairs_np(bad, boxes, [0, 3], [0, 0])
+    with pytest.raises(ValueError, match="outside its 60 boxes"):
+        giou_3d_pairs_np(boxes, boxes, [0], [60])
 
 
 @pytest.mark.parametrize("name, buggy_value", [("G12 z containment", 1.0), ("G14 nested", 0.45)])
@@ -476,6 +506,31 @@ def test_rotated_nms_matches_brute_force(seed, thr):
     # Scores as float32 and boxes in the [N, 5] form give the same choice.
     assert rotated_nms(t64(boxes)[:, [0, 1, 3, 4, 6]], torch.tensor(scores, dtype=torch.float32), thr).tolist() \
         == expected
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_greedy_pass_equals_the_vectorised_one(seed, dtype):
+    """On a CPU rotated NMS runs in compiled loops (float64); the vectorised pass (GPU, half precision) keeps the
+    same boxes, with classes and a post_max too."""
+    from m3det.geometry.compiled import greedy_nms_np
+
+    rng = np.random.default_rng(seed)
+    boxes, scores = random_scene(rng, 300)
+    top = t64(boxes)[np.argsort(-scores, kind="stable")].to(dtype)
+    labels = torch.as_tensor(rng.integers(0, 3, len(boxes)))
+    bev = top[:, [0, 1, 3, 4, 6]].double().numpy()
+    for thr in (0.01, 0.3):
+        for lab in (None, labels):
+            for post in (None, 7):
+                want = iou_module._greedy_kept(top, lab, thr, post).tolist()
+                got = greedy_nms_np(bev, None if lab is None else lab.numpy(), thr, post).tolist()
+                assert got == want and 0 < len(got) < len(boxes)
+    # a negative threshold suppresses every later box (of the class), apart or not; post_max 0 keeps none
+    assert greedy_nms_np(bev, None, -0.5, None).tolist() == [0]
+    assert greedy_nms_np(bev, labels.numpy(), -0.5, None).tolist() == sorted(
+        int(np.flatnonzero(labels.numpy() == c)[0]) for c in np.unique(labels.numpy()))
+    assert len(rotated_nms(top, torch.arange(len(top), 0, -1).to(dtype), 0.3, post_max=0)) == 0
 
 
 # ------------------------------------------------------------------------------------------- dtype, device

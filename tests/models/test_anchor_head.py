@@ -149,7 +149,10 @@ def test_max_over_classes_is_torch_max_with_the_first_class_winning_ties(classes
     x = torch.rand(2, 300, classes)
     x[0, :50] = 0.5  # every class tied
     x[1, :50, -1] = x[1, :50, 0]  # first and last tied
+    x[1, 60, -1] = x[1, 61, 0] = float("nan")  # a NaN wins, the first one
+    x[1, 62, :] = float("nan")
     values, labels = _max_over_classes(x)
     ref = x.max(dim=-1)
-    assert torch.equal(values, ref.values) and torch.equal(labels, ref.indices)
+    assert torch.allclose(values, ref.values, rtol=0, atol=0, equal_nan=True)
+    assert torch.equal(labels, ref.indices)
     assert (labels[0, :50] == 0).all()

@@ -78,13 +78,17 @@ class MSTR(nn.Module):
         R, n, C = x.shape
         h = a.num_heads
         d = C // h
-        q, k, v = torch.nn.functional.linear(x, a.in_proj_weight, a.in_proj_bias).view(R, n, 3, h, d).unbind(2)
+        qkv = torch.nn.functional.linear(x, a.in_proj_weight, a.in_proj_bias)
+        # the attention itself in at least float32 (as the fused kernel accumulates): half-precision products of
+        # large features would overflow
+        q, k, v = qkv.to(torch.promote_types(qkv.dtype, torch.float32)).view(R, n, 3, h, d).unbind(2)
         # n is a handful of frames: broadcast products beat a batched matmul of R * h tiny matrices
-        scores = (q[:, :, None] * k[:, None]).sum(-1) * d**-0.5  # [R, n_query, n_key, h]
+        scores = ((q * d**-0.5)[:, :, None] * k[:, None]).sum(-1)  # [R, n_query, n_key, h]
         # A trajectory without valid steps would mask every key (NaN): let it attend to all; its weight is 0 below.
-        ignore = ~valid & valid.any(dim=1, keepdim=True)
-        scores = scores.masked_fill(ignore[:, None, :, None], float("-inf"))
-        w = valid.to(x.dtype) / valid.sum(1, keepdim=True).clamp(min=1).to(x.dtype)  # [R, n] query weights
+        any_valid = valid.any(dim=1, keepdim=True)
+        scores = scores.masked_fill((~valid & any_valid)[:, None, :, None], float("-inf"))
+        w = valid.to(q.dtype) / valid.sum(1, keepdim=True).clamp(min=1).to(q.dtype)  # [R, n] query weights
         key_weight = (scores.softmax(2) * w[:, :, None, None]).sum(1)  # [R, n_key, h]
-        heads = (key_weight[..., None] * v).sum(1).reshape(R, C)  # [R, h, d] -> [R, C]
-        return torch.nn.functional.linear(heads, a.out_proj.weight, a.out_proj.bias) * valid.any(1, keepdim=True)
+        heads = (key_weight[..., None] * v).sum(1).reshape(R, C).to(x.dtype)  # [R, h, d] -> [R, C]
+        out = torch.nn.functional.linear(heads, a.out_proj.weight, a.out_proj.bias)
+        return torch.where(any_valid, out, out.new_zeros(()))

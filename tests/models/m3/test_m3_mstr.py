@@ -82,3 +82,17 @@ def test_without_valid_steps_and_without_attention():
     assert m(torch.zeros(0, 3, 4), torch.zeros(0, 3), torch.zeros(0, 3, dtype=torch.bool)).shape == (0, 4)
     with pytest.raises(ConfigError, match="mstr_heads"):
         MSTR(6, 4)
+
+
+def test_half_precision_features_do_not_overflow_the_attention():
+    """Large half-precision features (AMP): the attention runs in float32, as the fused kernel accumulates."""
+    torch.manual_seed(3)
+    m = MSTR(8, 2)
+    x = 200 * torch.randn(4, 5, 8)
+    t = -0.1 * torch.arange(5.0).flip(0).expand(4, 5)
+    valid = torch.tensor([[True] * 5, [False, True, True, False, True], [False] * 5, [True] + [False] * 4])
+    want = m(x, t, valid)
+    got = m.half()(x.half(), t.half(), valid)
+    assert got.dtype == torch.float16 and torch.isfinite(got).all()
+    torch.testing.assert_close(got.float(), want, rtol=2e-2, atol=2.0)
+    assert torch.all(got[2] == 0)
