@@ -98,12 +98,17 @@ def select_candidates(giou: np.ndarray, scores: np.ndarray, thr_high: float, max
     rank = np.empty(n_det, dtype=np.int64)
     rank[order] = np.arange(n_det)
     passing = giou[order] > thr_high + GIOU_TOL  # [D, T] in score order
-    for t in range(n_trk):
-        chosen = order[passing[:, t]][:max_candidates]
-        if reference is not None and reference[t] >= 0 and reference[t] not in chosen:
-            chosen = np.concatenate([chosen[: max_candidates - 1], [reference[t]]])
-            chosen = chosen[np.argsort(rank[chosen])]
-        idx[t, : len(chosen)] = chosen
+    slot = np.cumsum(passing, axis=0) - 1  # each passing detection's place in its track's list
+    trk, pos = np.nonzero((passing & (slot < max_candidates)).T)
+    idx[trk, slot[pos, trk]] = order[pos]
+    if reference is not None:  # the few tracks whose matched detection is not among the chosen ones
+        ref = np.asarray(reference, dtype=np.int64)
+        missing = np.flatnonzero(ref >= 0)
+        missing = missing[~(idx[missing] == ref[missing, None]).any(1)]
+        for t in missing:
+            chosen = idx[t][idx[t] >= 0]
+            chosen = np.concatenate([chosen[: max_candidates - 1], [ref[t]]])
+            idx[t, : len(chosen)] = chosen[np.argsort(rank[chosen])]
     return idx, idx >= 0
 
 
