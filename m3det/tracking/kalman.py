@@ -156,10 +156,19 @@ class ConstantVelocityKF:
         """
         dt = self._gaps(state, time)
         F = self._transition(dt)
-        x = np.einsum("tij,tj->ti", F, state.x)
-        x[:, YAW] = wrap_angle(x[:, YAW])
         P = F @ state.P @ np.swapaxes(F, 1, 2) + self.Q
-        return x, P
+        return self._predict_mean(state, dt), P
+
+    def predict_mean(self, state: KalmanState, time: float | np.ndarray) -> np.ndarray:
+        """``[T, 10]`` prior means at ``time`` (:meth:`predict` without the covariances: what association reads)."""
+        return self._predict_mean(state, self._gaps(state, time))
+
+    @staticmethod
+    def _predict_mean(state: KalmanState, dt: np.ndarray) -> np.ndarray:
+        x = state.x.copy()
+        x[:, _POS] += state.x[:, _VEL] * dt[:, None]  # F(dt) x: the positions move by their velocities
+        x[:, YAW] = wrap_angle(x[:, YAW])
+        return x
 
     def update(self, state: KalmanState, boxes: np.ndarray, time: float | np.ndarray) -> KalmanState:
         """Posterior of every track of ``state`` given its matched ``[T, 7]`` box at ``time``; a new state.

@@ -230,7 +230,7 @@ class Tracker:
         tr = self._tracks
         n_old = len(tr.ids)
         if n_old:
-            x_pred, _ = self.kf.predict(tr.kf, time)
+            x_pred = self.kf.predict_mean(tr.kf, time)
             pred = states_to_boxes(x_pred)
         else:
             pred = np.zeros((0, 7))
