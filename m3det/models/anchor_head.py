@@ -100,16 +100,20 @@ class AnchorHead(nn.Module):
                                flat(self.conv_box(feature), CODE_SIZE),
                                flat(self.conv_dir(feature), self.cfg.num_dir_bins))
 
-    def at_cells(self, value: torch.Tensor, target: torch.Tensor, base: HeadPredictions) -> HeadPredictions:
+    def at_cells(self, value: torch.Tensor, target: torch.Tensor, base: HeadPredictions,
+                 in_place: bool = False) -> HeadPredictions:
         """``base`` with the anchors of the flat cells ``target [Q]`` (``(b * H + row) * W + col``, distinct)
         replaced by this head on the features ``value [Q, C]`` there: :meth:`forward` of a map that differs from
-        ``base``'s only at those cells (the convolutions are 1x1, so each cell's anchors read that cell alone)."""
+        ``base``'s only at those cells (the convolutions are 1x1, so each cell's anchors read that cell alone).
+        ``in_place``: write into ``base``'s (contiguous) tensors instead of copies."""
         A = self.anchors_per_location
 
         def put(conv: nn.Conv2d, old: torch.Tensor) -> torch.Tensor:
             B, N, k = old.shape
             new = F.linear(value.to(old.dtype), conv.weight.flatten(1).to(old.dtype), conv.bias.to(old.dtype))
-            return old.reshape(B * (N // A), A, k).index_copy(0, target, new.view(-1, A, k)).view(B, N, k)
+            cells = old.view(B * (N // A), A, k) if in_place else old.reshape(B * (N // A), A, k)
+            write = cells.index_copy_ if in_place else cells.index_copy
+            return write(0, target, new.view(-1, A, k)).view(B, N, k)
 
         return HeadPredictions(put(self.conv_cls, base.cls_logits), put(self.conv_box, base.box_deltas),
                                put(self.conv_dir, base.dir_logits))

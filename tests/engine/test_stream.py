@@ -191,14 +191,16 @@ def test_tracks_scope_with_the_frozen_head_reruns_the_head_only_near_the_tracks(
     frames = [ds.read(f) for f in ds.clips()[0].frame_ids]
     calls = []
     real = model.stage2.head.at_cells
-    monkeypatch.setattr(model.stage2.head, "at_cells", lambda *a: calls.append(1) or real(*a))
+    monkeypatch.setattr(model.stage2.head, "at_cells",
+                        lambda *a, **k: calls.append(k.get("in_place", False)) or real(*a, **k))
     model.reset()
     fast = [model.step(f) for f in frames]
-    assert len(calls) == len(frames)  # the sparse head path ran at every step
+    assert calls == [False] * len(frames)  # the sparse head path over stage 1's predictions ran at every step
     monkeypatch.setattr(type(model), "shares_head", lambda self: False)
     model.reset()
     full = [model.step(f) for f in frames]
-    assert len(calls) == len(frames)
+    # without stage 1's predictions: the head over F_G,t, then the touched cells in place
+    assert calls == [False] * len(frames) + [True] * len(frames)
     for a, b in zip(fast, full):
         assert a.boxes.shape == b.boxes.shape
         torch.testing.assert_close(a.scores, b.scores, rtol=1e-5, atol=1e-6)

@@ -126,7 +126,8 @@ class SecondStage(nn.Module):
         Args:
             base: this head's predictions on ``current_global`` itself (streaming with stage 1's head frozen: stage
                 1's own). With ``fusion_scope: tracks`` the fused map is F_G,t outside the touched cells, so the
-                head then re-runs only on those cells and ``base`` gives the rest.
+                head then re-runs only on those cells and ``base`` gives the rest (in eval mode without ``base``
+                the head runs over F_G,t for it: the fused map is never materialised).
             pillar_map: as in :meth:`step_features`.
             steps: :meth:`step_features` of ``traj`` already at hand (streaming: each frame's kept in the memory
                 bank), instead of ``crops``.
@@ -134,9 +135,12 @@ class SecondStage(nn.Module):
         if steps is None:
             steps = self.step_features(traj, crops, radar, pillar_map)
         temporal = self.aggregate(steps, traj)
-        if base is not None and self.fusion.scope == "tracks":
+        if self.fusion.scope == "tracks" and (base is not None or not self.training):
             target, value = self.fusion.at_cells(current_global, temporal, traj)
-            return self.head.at_cells(value, target, base)
+            if base is not None:
+                return self.head.at_cells(value, target, base)
+            # inference: the head over F_G,t, then over the fused cells in place (no fused copy of the map)
+            return self.head.at_cells(value, target, self.head(current_global), in_place=True)
         return self.head(self.fusion(current_global, temporal, traj))
 
     def loss(self, pred: HeadPredictions, gt_boxes: torch.Tensor, gt_labels: torch.Tensor,

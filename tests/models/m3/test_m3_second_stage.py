@@ -223,3 +223,24 @@ def test_output_threshold_keeps_the_evaluated_set(tiny, make_trajectories):
     assert (got.scores >= head.score_threshold).all()
     for k in ("boxes", "scores", "labels", "bev_index", "batch_index"):
         assert torch.equal(getattr(got, k), getattr(want, k)), k
+
+
+def test_tracks_scope_in_eval_mode_never_builds_the_fused_map(tiny, make_trajectories):
+    """``fusion_scope: tracks`` at inference: the head over F_G,t, its touched cells rewritten in place, equals the
+    head over the fused map (the training path), with a trained-looking head and fusion."""
+    cfg, stage1 = tiny
+    cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={
+        "stage2": cfg.model.stage2.model_copy(update={"fusion_scope": "tracks"})})})
+    torch.manual_seed(4)
+    model = SecondStage.from_stage1(cfg, stage1).eval()
+    with torch.no_grad():
+        for p in (*model.head.parameters(), model.fusion.norm.weight):
+            p.add_(0.1 * torch.randn_like(p))
+    fg, fl, traj, radar = inputs(cfg, stage1.spec, make_trajectories)
+    crops = model.crop(traj, fg, fl)
+    with torch.no_grad():
+        pred = model(fg[:, -1], traj, crops, radar)
+        dense = model.head(model.fusion(fg[:, -1], model.temporal_features(traj, crops, radar), traj))
+    assert not torch.allclose(pred.cls_logits, model.head(fg[:, -1]).cls_logits)  # the tracks changed something
+    for name in ("cls_logits", "box_deltas", "dir_logits"):
+        torch.testing.assert_close(getattr(pred, name), getattr(dense, name), rtol=1e-5, atol=1e-5)
