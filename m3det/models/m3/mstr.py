@@ -64,9 +64,7 @@ class MSTR(nn.Module):
         if x.shape[0] == 0:
             return x.new_zeros(0, x.shape[-1])
         t = torch.where(valid, time_offset, time_offset.new_zeros(()))
-        # a batch holds a handful of distinct offsets (its frames' times): encode each once
-        offsets, which = torch.unique(t, return_inverse=True)
-        x = x + self.time(offsets)[which].to(x.dtype)
+        x = x + self.time(t).to(x.dtype)
         return masked_mean(x, valid) + self._mean_attention(x, valid)
 
     def _mean_attention(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
