@@ -42,12 +42,13 @@ WRITER = textwrap.dedent("""
     from m3det.engine.checkpoint import save_checkpoint
     path, n = sys.argv[1], int(sys.argv[2])
     for i in range(1, 10_000):
+        w = torch.full((n,), float(i))  # built first: "saving" means the save itself has begun
         print(f"saving {i}", flush=True)
-        save_checkpoint(path, {"model": {"w": torch.full((n,), float(i))}, "counter": i})
+        save_checkpoint(path, {"model": {"w": w}, "counter": i})
 """)
 ELEMENTS = 8_000_000
 """32 MB per save, so that a kill right after a save starts lands inside the write."""
-KILL_DELAYS_S = (0.0, 0.005, 0.02, 0.05)
+KILL_DELAYS_S = (0.0, 0.005, 0.02, 0.05, 0.1)
 
 
 def test_sigkill_during_saves_never_leaves_a_corrupt_last_checkpoint(tmp_path, subprocess_env):
