@@ -279,9 +279,12 @@ class M3Detector(nn.Module):
                     steps = self.stage2.step_features(traj, self.stage2.crop(traj, st.bank.global_maps(),
                                                                              st.bank.local_maps()),
                                                       pillar_map=st.bank.radar_maps())
-            pred = self.stage2(output.global_bev, traj, None, base=base, steps=steps)
-        with t("stage-2 NMS"):
-            dets = self.stage2.detect(pred)
+            if self.stage2.sparse_inference(base):
+                pred, cells = None, self.stage2.fused_cells(output.global_bev, traj, steps=steps)
+            else:
+                pred = self.stage2(output.global_bev, traj, None, base=base, steps=steps)
+        with t("stage-2 detection"):  # the head where it has not run yet, decoding, NMS
+            dets = self.stage2.detect(pred) if pred is not None else self.stage2.detect_cells(output.global_bev, cells)
         return dets, batch, output
 
     def shares_head(self) -> bool:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -87,18 +88,26 @@ class AnchorHead(nn.Module):
         return self.anchors.reshape(-1, CODE_SIZE)
 
     # --------------------------------------------------------------------------------------- forward
+    def _stacked(self) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+        """The three 1x1 convolutions as one ``[A * (n_classes + 7 + n_dir), C]`` weight and bias, and each one's
+        output width: one pass over the map instead of three (the parameters stay the three convolutions')."""
+        convs = (self.conv_cls, self.conv_box, self.conv_dir)
+        weight = torch.cat([c.weight.flatten(1) for c in convs])
+        return weight, torch.cat([c.bias for c in convs]), [c.out_channels for c in convs]
+
+    def _predictions(self, out: torch.Tensor, widths: list[int], B: int) -> HeadPredictions:
+        """``[..., sum(widths)]`` stacked outputs (the last axis the channels) -> :class:`HeadPredictions`."""
+        k = (self.num_classes, CODE_SIZE, self.cfg.num_dir_bins)
+        return HeadPredictions(*(part.reshape(B, -1, n) for part, n in zip(out.split(widths, -1), k)))
+
     def forward(self, feature: torch.Tensor) -> HeadPredictions:
         """``[B, C, rows, cols]`` -> :class:`HeadPredictions`."""
         B, _, H, W = feature.shape
         if (H, W) != self.grid.shape:
             raise ValueError(f"head expects a {self.grid.shape} map, got {(H, W)}")
-
-        def flat(x: torch.Tensor, k: int) -> torch.Tensor:
-            return x.permute(0, 2, 3, 1).reshape(B, -1, k)
-
-        return HeadPredictions(flat(self.conv_cls(feature), self.num_classes),
-                               flat(self.conv_box(feature), CODE_SIZE),
-                               flat(self.conv_dir(feature), self.cfg.num_dir_bins))
+        weight, bias, widths = self._stacked()
+        out = F.conv2d(feature, weight[:, :, None, None], bias)  # [B, sum(widths), H, W]
+        return self._predictions(out.permute(0, 2, 3, 1), widths, B)
 
     def at_cells(self, value: torch.Tensor, target: torch.Tensor, base: HeadPredictions,
                  in_place: bool = False) -> HeadPredictions:
@@ -107,16 +116,18 @@ class AnchorHead(nn.Module):
         ``base``'s only at those cells (the convolutions are 1x1, so each cell's anchors read that cell alone).
         ``in_place``: write into ``base``'s (contiguous) tensors instead of copies."""
         A = self.anchors_per_location
+        weight, bias, widths = self._stacked()
+        dtype = base.cls_logits.dtype
+        new = self._predictions(F.linear(value.to(dtype), weight.to(dtype), bias.to(dtype)), widths, 1)
 
-        def put(conv: nn.Conv2d, old: torch.Tensor) -> torch.Tensor:
+        def put(fresh: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
             B, N, k = old.shape
-            new = F.linear(value.to(old.dtype), conv.weight.flatten(1).to(old.dtype), conv.bias.to(old.dtype))
             cells = old.view(B * (N // A), A, k) if in_place else old.reshape(B * (N // A), A, k)
             write = cells.index_copy_ if in_place else cells.index_copy
-            return write(0, target, new.view(-1, A, k)).view(B, N, k)
+            return write(0, target, fresh.view(-1, A, k).to(old.dtype)).view(B, N, k)
 
-        return HeadPredictions(put(self.conv_cls, base.cls_logits), put(self.conv_box, base.box_deltas),
-                               put(self.conv_dir, base.dir_logits))
+        return HeadPredictions(put(new.cls_logits, base.cls_logits), put(new.box_deltas, base.box_deltas),
+                               put(new.dir_logits, base.dir_logits))
 
     # ------------------------------------------------------------------------------------------ loss
     def loss(self, pred: HeadPredictions, gt_boxes: torch.Tensor, gt_labels: torch.Tensor,
@@ -172,22 +183,124 @@ class AnchorHead(nn.Module):
 
         Only the anchors scoring at least the threshold are decoded (the same boxes as :meth:`decode`'s there).
         """
-        cfg = self.cfg
-        thr = cfg.tracker_score_threshold if score_threshold is None else score_threshold
         pred = _float32(pred)
-        anchors = self.flat_anchors()
-        scores, labels = _max_over_classes(torch.sigmoid(pred.cls_logits))
         parts = []
-        for b in range(scores.shape[0]):
-            keep = torch.nonzero(scores[b] >= thr).squeeze(1)
-            bx = self._decode_boxes(pred.box_deltas[b, keep], pred.dir_logits[b, keep], anchors[keep])
-            sc, lb = scores[b, keep], labels[b, keep]
-            idx = rotated_nms(bx, sc, cfg.nms_threshold, cfg.nms_pre_max, cfg.nms_post_max)
-            bx, sc, lb = bx[idx], sc[idx], lb[idx]
-            parts.append(Detections(boxes=bx, scores=sc, labels=lb,
-                                    bev_index=self.grid.clamped_cell_of(bx[:, 0], bx[:, 1]),
-                                    batch_index=torch.full_like(lb, b)))
+        for b, (keep, sc, lb) in enumerate(self._passing(pred.cls_logits, score_threshold)):
+            parts.append(self._detections(b, self._decode_boxes(pred.box_deltas[b, keep], pred.dir_logits[b, keep],
+                                                                self.flat_anchors()[keep]), sc, lb))
         return Detections.cat(parts)
+
+    @torch.no_grad()
+    def detect_map(self, feature: torch.Tensor, score_threshold: float | None = None,
+                   cells: tuple[torch.Tensor, torch.Tensor] | None = None) -> Detections:
+        """``detect(self(feature))`` where ``feature`` is ``[B, C, rows, cols]`` with, if given, ``cells =
+        (target [Q], value [Q, C])`` in place of its features at the flat cells ``target`` (as :meth:`at_cells`
+        writes them). Inference only: the class logits are computed everywhere, the box and direction outputs
+        only at the cells of the anchors that pass the threshold (a few hundred of the map's cells). Equal to
+        :meth:`detect` of :meth:`forward` up to float rounding."""
+        B, C, H, W = feature.shape
+        if (H, W) != self.grid.shape:
+            raise ValueError(f"head expects a {self.grid.shape} map, got {(H, W)}")
+        A, K = self.anchors_per_location, self.num_classes
+        weight, bias, widths = self._stacked()
+        n_cls = widths[0]
+        flat = feature.flatten(2)  # [B, C, H * W]
+        # channel-major class logits [B, A * K, H * W]: each class row contiguous, no reordering into anchor order
+        w_cls, b_cls = weight[:n_cls].to(flat.dtype), bias[:n_cls, None].to(flat.dtype)
+        cls = torch.stack([torch.addmm(b_cls, w_cls, flat[b]) for b in range(B)])  # addmm: faster than a bmm
+        lookup = None
+        if cells is not None and len(cells[0]):
+            target, value = cells
+            value = value.to(flat.dtype)
+            cls[target // (H * W), :, target % (H * W)] = F.linear(value, w_cls, b_cls[:, 0]).to(cls.dtype)
+            lookup = torch.full((B * H * W,), -1, dtype=torch.int64, device=feature.device)
+            lookup[target] = torch.arange(len(target), device=feature.device)
+        cls = cls.float().view(B, A, K, H * W)
+        candidates = _best_logit(cls.movedim(2, -1)) >= _logit_floor(self._threshold(score_threshold))  # [B, A, HW]
+        if int(candidates.sum()) > _SPARSE_MAX_SHARE * candidates.numel():  # e.g. untrained weights: the dense head
+            dense = self(feature)
+            if lookup is not None:
+                dense = self.at_cells(value, cells[0], dense, in_place=True)
+            return self.detect(dense, score_threshold)
+        parts = []
+        for b in range(B):
+            anchor = torch.nonzero(candidates[b].T.reshape(-1)).squeeze(1)  # ascending: forward's anchor order
+            at = anchor % A * (H * W) + anchor // A  # into each class's [A * H * W] logits
+            logits = torch.stack([cls[b, :, j].reshape(-1).index_select(0, at) for j in range(K)], -1)
+            keep, sc, lb = self._pass(anchor, logits, score_threshold)
+            # the box and direction outputs once per cell that holds a passing anchor (keep ascends: so do cells)
+            cell, inverse = torch.unique_consecutive(keep // A, return_inverse=True)
+            x = flat[b].index_select(1, cell).T  # [u, C] the cells' features, then the fused ones where given
+            if lookup is not None:
+                row = lookup[b * H * W + cell]
+                x = torch.where((row >= 0)[:, None], value[row.clamp(min=0)], x)
+            out = F.linear(x, weight[n_cls:].to(x.dtype), bias[n_cls:].to(x.dtype)).float()  # [u, A * (7 + n_dir)]
+            pick = inverse * A + keep % A  # each anchor's row of the [u * A, k] outputs
+            box = out[:, :widths[1]].reshape(-1, CODE_SIZE).index_select(0, pick)
+            direction = out[:, widths[1]:].reshape(-1, self.cfg.num_dir_bins).index_select(0, pick)
+            parts.append(self._detections(b, self._decode_boxes(box, direction, self.flat_anchors()[keep]), sc, lb))
+        return Detections.cat(parts)
+
+    def _threshold(self, score_threshold: float | None) -> float:
+        return self.cfg.tracker_score_threshold if score_threshold is None else score_threshold
+
+    def _passing(self, cls_logits: torch.Tensor, score_threshold: float | None
+                 ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Per sample of the float32 ``[B, N, n_classes]`` logits, the anchors whose best class probability reaches
+        the threshold: ``(anchor [k], score [k], label [k])``."""
+        # The sigmoid is monotone: anchors whose best logit is clearly below logit(thr) cannot pass, so the
+        # sigmoid, the class maximum and the exact test run on the few candidates left (a few hundred of ~40k).
+        candidates = _best_logit(cls_logits) >= _logit_floor(self._threshold(score_threshold))
+        out = []
+        for b in range(cls_logits.shape[0]):
+            cand = torch.nonzero(candidates[b]).squeeze(1)
+            out.append(self._pass(cand, cls_logits[b].index_select(0, cand), score_threshold))
+        return out
+
+    def _pass(self, anchor: torch.Tensor, logits: torch.Tensor, score_threshold: float | None
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The candidate anchors ``[k]`` (ascending) with float32 class logits ``[k, n_classes]`` that reach the
+        threshold: ``(anchor, score, label)``."""
+        # float64, then rounded: a float32 sigmoid's last bit depends on an element's position in the tensor
+        # (vectorised body or scalar tail), so a score would change with the set of candidates around it
+        sc, lb = _max_over_classes(torch.sigmoid(logits.double()).to(logits.dtype))
+        passing = sc >= self._threshold(score_threshold)
+        return anchor[passing], sc[passing], lb[passing]
+
+    def _detections(self, b: int, boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor) -> Detections:
+        """Rotated NMS of sample ``b``'s decoded candidates -> its :class:`Detections`."""
+        cfg = self.cfg
+        idx = rotated_nms(boxes, scores, cfg.nms_threshold, cfg.nms_pre_max, cfg.nms_post_max)
+        bx, sc, lb = boxes[idx], scores[idx], labels[idx]
+        return Detections(boxes=bx, scores=sc, labels=lb, bev_index=self.grid.clamped_cell_of(bx[:, 0], bx[:, 1]),
+                          batch_index=torch.full_like(lb, b))
+
+
+# detect_map computes boxes per cell where at most this share of the anchors are candidates, else over the map.
+_SPARSE_MAX_SHARE = 0.125
+
+# Candidates are taken this far below logit(threshold), far more than float32's sigmoid rounding can move a score
+# (near a probability of 1 a float32 step spans more logits, hence the second term; above _PREFILTER_MAX none).
+_LOGIT_MARGIN = 0.01
+_PREFILTER_MAX = 1.0 - 1e-5
+
+
+def _logit_floor(threshold: float) -> float:
+    """A logit below which no class probability reaches ``threshold`` (``-inf`` where every anchor may)."""
+    thr = float(np.float32(threshold))  # the scores are float32: compare with the threshold as they will
+    if not 0.0 < thr < _PREFILTER_MAX:
+        return -math.inf
+    return math.log(thr / (1.0 - thr)) - _LOGIT_MARGIN - 1e-6 / (1.0 - thr)
+
+
+def _best_logit(logits: torch.Tensor) -> torch.Tensor:
+    """``[B, N, K]`` -> ``[B, N]`` maximum over the classes, NaN where any is NaN (then no candidate). K - 1
+    element-wise maxima of the class columns: several times faster on a CPU than a reduction over an axis of 3."""
+    cols = logits.unbind(-1)
+    best = cols[0]
+    for col in cols[1:]:
+        best = torch.maximum(best, col)
+    return best
 
 
 def _max_over_classes(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -178,7 +178,7 @@ def test_bench_speed_with_a_checkpoint_uses_its_embedded_config(world, tmp_path)
     assert res["preset"] == "tiny" and res["weights"] == "checkpoint" and res["frames"] == 2
     # the step's parts, each timed (no figure asserted: timings are measured, not tested)
     assert list(res["parts_ms"]) == ["pipeline", "stage 1", "stage-1 NMS (tracker threshold)", "tracker",
-                                     "memory bank", "trajectories and crops", "stage 2", "stage-2 NMS"]
+                                     "memory bank", "trajectories and crops", "stage 2", "stage-2 detection"]
     assert all(v > 0 for v in res["parts_ms"].values())
 
 
@@ -197,10 +197,15 @@ def test_tracks_scope_with_the_frozen_head_reruns_the_head_only_near_the_tracks(
     fast = [model.step(f) for f in frames]
     assert calls == [False] * len(frames)  # the sparse head path over stage 1's predictions ran at every step
     monkeypatch.setattr(type(model), "shares_head", lambda self: False)
+    maps = []
+    real_map = model.stage2.head.detect_map
+    monkeypatch.setattr(model.stage2.head, "detect_map", lambda *a, **k: maps.append(1) or real_map(*a, **k))
     model.reset()
     full = [model.step(f) for f in frames]
-    # without stage 1's predictions: the head over F_G,t, then the touched cells in place
-    assert calls == [False] * len(frames) + [True] * len(frames)
+    # without stage 1's predictions: the head's classes over F_G,t and the fused cells, boxes where they pass (or,
+    # where most anchors pass, as this tiny model's may, the head over F_G,t with the fused cells in place)
+    assert calls[:len(frames)] == [False] * len(frames) and all(calls[len(frames):])
+    assert len(maps) == len(frames)
     for a, b in zip(fast, full):
         assert a.boxes.shape == b.boxes.shape
         torch.testing.assert_close(a.scores, b.scores, rtol=1e-5, atol=1e-6)

@@ -156,3 +156,94 @@ def test_max_over_classes_is_torch_max_with_the_first_class_winning_ties(classes
     assert torch.allclose(values, ref.values, rtol=0, atol=0, equal_nan=True)
     assert torch.equal(labels, ref.indices)
     assert (labels[0, :50] == 0).all()
+
+
+def test_the_stacked_convolutions_are_the_three_convolutions():
+    """forward's one stacked pass and at_cells' one matmul against each convolution applied on its own."""
+    head, _ = tiny_head()
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for conv in (head.conv_cls, head.conv_box, head.conv_dir):
+            conv.weight.copy_(torch.randn(conv.weight.shape, generator=g))
+            conv.bias.copy_(torch.randn(conv.bias.shape, generator=g))
+        x = torch.randn(2, 4, 8, 8, generator=g)
+        pred = head(x)
+        for conv, got, k in ((head.conv_cls, pred.cls_logits, 3), (head.conv_box, pred.box_deltas, 7),
+                             (head.conv_dir, pred.dir_logits, 2)):
+            ref = conv(x).permute(0, 2, 3, 1).reshape(2, -1, k)
+            torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+        # at_cells: change three cells of sample 1, rerun only there.
+        y = x.clone()
+        cells = torch.tensor([64 + 5, 64 + 17, 64 + 63])
+        y.view(2, 4, 64)[1, :, cells - 64] = torch.randn(4, 3, generator=g)
+        patched = head.at_cells(y.permute(0, 2, 3, 1).reshape(-1, 4)[cells], cells, pred)
+        dense = head(y)
+        for a, b in ((patched.cls_logits, dense.cls_logits), (patched.box_deltas, dense.box_deltas),
+                     (patched.dir_logits, dense.dir_logits)):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("thr", [0.0, 1e-6, 0.1, 0.5, 0.999, 0.999999, 1 - 1e-8, 1.0])
+def test_detect_keeps_exactly_the_anchors_whose_probability_reaches_the_threshold(thr):
+    """detect's logit prefilter drops nothing the sigmoid would keep: logits at, just below and just above
+    logit(thr), NaN rows, and thresholds at 0 and 1. Every kept anchor survives NMS (threshold 1)."""
+    head, _ = tiny_head("model.head.nms_threshold=1.0", "model.head.nms_pre_max=100000",
+                        "model.head.nms_post_max=100000")
+    N = head.num_anchors
+    g = torch.Generator().manual_seed(7)
+    cls = torch.randn(1, N, 3, generator=g) * 4
+    if 0 < thr < 1:
+        at = math.log(thr / (1 - thr))
+        cls[0, :30, 1] = at
+        cls[0, 30:60, 2] = torch.nextafter(torch.tensor(at), torch.tensor(-math.inf)).item()
+        cls[0, 60:90, 0] = torch.nextafter(torch.tensor(at), torch.tensor(math.inf)).item()
+    cls[0, 90:95, 1] = float("nan")
+    cls[0, 95:100, 2] = 30.0  # sigmoid 1.0 in float32
+    pred = HeadPredictions(cls, torch.zeros(1, N, 7), torch.zeros(1, N, 2))
+    probs = torch.sigmoid(cls[0].double()).float()  # detect's scores: the sigmoid in float64, rounded
+    ref = probs.max(-1)
+    want = ref.values >= thr  # NaN rows compare False
+    dets = head.detect(pred, score_threshold=thr)
+    assert len(dets) == int(want.sum())
+    torch.testing.assert_close(dets.scores.sort().values, ref.values[want].sort().values, rtol=0, atol=0)
+    labels = sorted(zip(dets.scores.tolist(), dets.labels.tolist()))
+    assert labels == sorted(zip(ref.values[want].tolist(), ref.indices[want].tolist()))
+
+
+@pytest.mark.parametrize("crowded", [False, True])
+@pytest.mark.parametrize("with_cells", [False, True])
+def test_detect_map_is_detect_of_the_head_over_the_map(with_cells, crowded):
+    """detect_map (classes everywhere, boxes only where an anchor passes) against detect(head(map)), with the
+    map's features replaced at a few cells of both samples as at_cells writes them; ``crowded``: nearly every
+    anchor passes (untrained weights), so detect_map takes the dense head."""
+    head, _ = tiny_head("model.head.nms_threshold=0.3")
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for conv in (head.conv_cls, head.conv_box, head.conv_dir):
+            conv.weight.copy_(torch.randn(conv.weight.shape, generator=g))
+            conv.bias.copy_(torch.randn(conv.bias.shape, generator=g) * 0.3)
+        head.conv_cls.bias.add_(4.0 if crowded else -6.0)  # ~8 % of the anchors pass, or nearly all
+    x = torch.randn(2, 4, 8, 8, generator=g)
+    cells = None
+    dense = x
+    if with_cells:
+        target = torch.tensor([3, 9, 10, 40, 64 + 0, 64 + 27, 64 + 63])
+        value = torch.randn(len(target), 4, generator=g) * 2
+        dense = x.clone()
+        dense.view(2, 4, 64)[target // 64, :, target % 64] = value
+        cells = (target, value)
+    want = head.detect(head(dense), score_threshold=0.2)
+    dense_calls = []
+    real = head.detect
+    head.detect = lambda *a, **k: dense_calls.append(1) or real(*a, **k)
+    got = head.detect_map(x, score_threshold=0.2, cells=cells)
+    head.detect = real
+    assert len(dense_calls) == int(crowded)  # the sparse path unless nearly every anchor passes
+    assert len(want) > 10 and len(got) == len(want)
+    torch.testing.assert_close(got.scores, want.scores, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(got.boxes, want.boxes, rtol=1e-5, atol=1e-5)
+    assert torch.equal(got.labels, want.labels) and torch.equal(got.batch_index, want.batch_index)
+    assert torch.equal(got.bev_index, want.bev_index)
+    if with_cells:  # the replaced cells matter: without them the detections differ
+        plain = head.detect(head(x), score_threshold=0.2)
+        assert len(plain) != len(want) or not torch.allclose(plain.scores, want.scores)

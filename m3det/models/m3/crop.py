@@ -36,7 +36,8 @@ def gather_patches(maps: torch.Tensor, batch: torch.Tensor, slot: torch.Tensor, 
     s = slot.clamp(0, S - 1)[..., None, None]
     # Advanced indices separated by a slice: the broadcast index dims come first, the channel dim last.
     patch = maps[b, s, :, rows.clamp(0, H - 1), cols.clamp(0, W - 1)]  # [*, size, size, C]
-    patch = torch.where(inside[..., None], patch, patch.new_zeros(()))
+    if patch.device.type != "cpu" or not bool(inside.all()):  # as conv_patches: skip the pass where all is inside
+        patch = patch.masked_fill(~inside[..., None], 0)
     return patch.movedim(-1, -3)
 
 
@@ -76,7 +77,10 @@ def conv_patches(maps: torch.Tensor, batch: torch.Tensor, slot: torch.Tensor, ro
         flat = base.reshape(1, k * k * N) + torch.arange(C, device=maps.device)[:, None] * (H * W)
         gathered = maps.reshape(-1).index_select(0, flat.reshape(-1))
     gathered = gathered.view(C, k * k, N)
-    gathered = torch.where(inside, gathered, gathered.new_zeros(()))  # zero padding (a clamped cell may be inf)
+    # zero padding (a clamped cell may hold inf): a pass over the whole block, skipped on a CPU when every tap is
+    # inside the map (the usual case: the cells lie near objects, rarely at the border)
+    if gathered.device.type != "cpu" or not bool(inside.all()):
+        gathered = gathered.masked_fill(~inside, 0)
     out = (weight.reshape(weight.shape[0], C * k * k) @ gathered.reshape(C * k * k, N)).T  # [N, O]
     return out.reshape(*shape, weight.shape[0])
 

@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from m3det.models.grid import BEVGrid
-from m3det.models.m3.crop import conv_patches, gather_cells
+from m3det.models.m3.crop import conv_patches
 from m3det.models.norm import BN_EPS, BN_MOMENTUM
 from m3det.structures import TrajectoryBatch
 
@@ -60,10 +60,7 @@ def footprint_cells(boxes: torch.Tensor, centre_index: torch.Tensor, grid: BEVGr
     t_parts, r_parts, c_parts = [tracks], [centre_index[:, 0]], [centre_index[:, 1]]
     if footprint and boxes.shape[0] > 0:
         b = boxes.to(torch.float64)
-        reach = 0.5 * torch.hypot(b[:, 3], b[:, 4]).max().item()  # farthest box point from its centre
-        if not math.isfinite(reach):
-            raise ValueError("TrajectoryBatch.current_box: box sizes must be finite")
-        half = int(math.ceil(reach / min(grid.dx, grid.dy))) + 1  # +1: the centre's own cell is not centred
+        half = _footprint_half(b, grid)
         # Each track tests a window of cells around its centre cell, slid into the grid (it then still holds
         # every in-grid cell within `half` of the centre), so a large box costs at most the grid's cells.
         size_r, size_c = min(2 * half + 1, H), min(2 * half + 1, W)
@@ -89,17 +86,52 @@ def footprint_cells(boxes: torch.Tensor, centre_index: torch.Tensor, grid: BEVGr
     return key // (H * W), (key // W) % H, key % W
 
 
+def _footprint_half(boxes: torch.Tensor, grid: BEVGrid) -> int:
+    """Half the side, in cells, of a window around a centre cell that holds every cell of the ``[R, 7]`` float64
+    boxes' BEV rectangles."""
+    reach = 0.5 * torch.hypot(boxes[:, 3], boxes[:, 4]).max().item()  # farthest box point from its centre
+    if not math.isfinite(reach):
+        raise ValueError("TrajectoryBatch.current_box: box sizes must be finite")
+    return int(math.ceil(reach / min(grid.dx, grid.dy))) + 1  # +1: the centre's own cell is not centred
+
+
 def reprojection_cells(traj: TrajectoryBatch, grid: BEVGrid, batch_size: int, footprint: bool
                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """The cells the tracks write and which track wins each: ``(cell [P], track [P])`` int64, ``cell`` the flat
-    index ``(b * H + row) * W + col`` into ``[B, H, W]``, every cell once."""
-    H, W = grid.shape
+    index ``(b * H + row) * W + col`` into ``[B, H, W]``, every cell once, ordered by track, row and column.
+    On a CPU a compiled loop (cell_plans.py) gives the same integers as the torch formulation."""
     R = traj.num_trajectories
-    track, row, col = footprint_cells(traj.current_box, traj.current_index, grid, footprint)
     # Priority R for the best track, down to 1: score descending, then track index ascending (stable sort).
     order = torch.sort(-traj.track_score.to(torch.float64), stable=True).indices
     priority = torch.empty(R, dtype=torch.int64, device=order.device)
     priority[order] = R - torch.arange(R, device=order.device)
+    if traj.current_box.device.type == "cpu":
+        return _reprojection_cells_compiled(traj, grid, batch_size, footprint, priority)
+    return _reprojection_cells_torch(traj, grid, batch_size, footprint, priority)
+
+
+def _reprojection_cells_compiled(traj: TrajectoryBatch, grid: BEVGrid, batch_size: int, footprint: bool,
+                                 priority: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    from m3det.models.m3.cell_plans import footprint_plan_np  # numba: compiled at the first call
+
+    b = traj.current_box.detach().to(torch.float64)
+    if len(b) and not (0 <= int(traj.batch_index.min()) and int(traj.batch_index.max()) < batch_size):
+        raise ValueError(f"TrajectoryBatch.batch_index: expected values in [0, {batch_size}) (numba checks no bounds)")
+    half = _footprint_half(b, grid) if footprint and len(b) else 0
+    yaw = b[:, 6]
+    cos, sin = torch.cos(yaw), torch.sin(yaw)  # torch's, as footprint_cells uses them
+    cell, track = footprint_plan_np(*(v.contiguous().numpy() for v in (b[:, 0], b[:, 1], b[:, 3], b[:, 4], cos, sin)),
+                                    *(v.contiguous().numpy() for v in (traj.current_index[:, 0],
+                                                                       traj.current_index[:, 1],
+                                                                       traj.batch_index, priority)),
+                                    footprint, half, grid.shape, (grid.x0, grid.y0), (grid.dx, grid.dy), batch_size)
+    return torch.from_numpy(cell), torch.from_numpy(track)
+
+
+def _reprojection_cells_torch(traj: TrajectoryBatch, grid: BEVGrid, batch_size: int, footprint: bool,
+                              priority: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    H, W = grid.shape
+    track, row, col = footprint_cells(traj.current_box, traj.current_index, grid, footprint)
     cell = (traj.batch_index[track] * H + row) * W + col
     best = torch.full((batch_size * H * W,), -1, dtype=torch.int64, device=cell.device)
     best = best.scatter_reduce(0, cell, priority[track], reduce="amax", include_self=True)
@@ -251,11 +283,35 @@ def sparse_conv(feats: torch.Tensor, cell: torch.Tensor, weight: torch.Tensor, s
     Q * k * k mostly zero input vectors a gather of the output cells' patches would multiply (Q is up to k * k
     times P).
     """
-    H, W = shape
     k = weight.shape[-1]
+    c_out, c_in = weight.shape[:2]
+    if k % 2 == 0:
+        raise ValueError(f"sparse_conv: the kernel must be odd, got {k}")
+    if cell.device.type == "cpu":
+        from m3det.models.m3.cell_plans import sparse_conv_plan_np  # numba: compiled at the first call
+
+        if len(cell) and not (0 <= int(cell.min()) and int(cell.max()) < batch_size * shape[0] * shape[1]):
+            raise ValueError(f"sparse_conv: cells must be in [0, {batch_size * shape[0] * shape[1]})")
+        target, src = (torch.from_numpy(a) for a in sparse_conv_plan_np(
+            cell.numpy(), (torch.arange(len(cell)) if rows is None else rows).numpy(), len(feats), shape,
+            batch_size, k))
+    else:
+        target, src = _sparse_conv_plan_torch(cell, rows, len(feats), shape, batch_size, k)
+    taps = feats @ weight.permute(1, 2, 3, 0).reshape(c_in, k * k * c_out)  # [N, k * k * C_out]
+    taps = torch.cat([taps, taps.new_zeros(1, k * k * c_out)]).view((len(feats) + 1) * k * k, c_out)
+    # output cell q sums the rows src[q, tap] * k * k + tap of the [N + 1, k * k] tap table (one bag per cell,
+    # in tap order): no [Q, k * k, C_out] intermediate
+    value = F.embedding_bag(src * (k * k) + torch.arange(k * k, device=cell.device), taps, mode="sum")  # [Q, C_out]
+    return target, value
+
+
+def _sparse_conv_plan_torch(cell: torch.Tensor, rows: torch.Tensor | None, num_rows: int, shape: tuple[int, int],
+                            batch_size: int, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`sparse_conv`'s ``(target [Q], src [Q, k * k])``: the reached output cells (ascending) and the row of
+    ``feats`` (``num_rows``: zero) each reads at each tap (cell_plans.py's compiled loop on a CPU)."""
+    H, W = shape
     half = k // 2
     device = cell.device
-    c_out, c_in = weight.shape[:2]
     b, row, col = cell // (H * W), (cell // W) % H, cell % W
     offs = torch.arange(-half, half + 1, device=device)
     o_row = (row[:, None, None] + offs[None, :, None]).expand(-1, k, k)
@@ -263,27 +319,20 @@ def sparse_conv(feats: torch.Tensor, cell: torch.Tensor, weight: torch.Tensor, s
     inside = (o_row >= 0) & (o_row < H) & (o_col >= 0) & (o_col < W)
     target = torch.unique(((b[:, None, None] * H + o_row) * W + o_col)[inside])  # [Q]
     # which row of feats (or the zero row N) each output cell reads at each kernel tap
-    lookup = torch.full((batch_size * H * W,), len(feats), dtype=torch.int64, device=device)
+    lookup = torch.full((batch_size * H * W,), num_rows, dtype=torch.int64, device=device)
     lookup[cell] = torch.arange(len(cell), device=device) if rows is None else rows
     tb, t_row, t_col = target // (H * W), (target // W) % H, target % W
     i_row = t_row[:, None, None] + offs[None, :, None]  # output (r, c) reads input (r + i - half, c + j - half)
     i_col = t_col[:, None, None] + offs[None, None, :]
     ok = (i_row >= 0) & (i_row < H) & (i_col >= 0) & (i_col < W)
     src = lookup[((tb[:, None, None] * H + i_row.clamp(0, H - 1)) * W + i_col.clamp(0, W - 1))]
-    src = torch.where(ok, src, torch.full_like(src, len(feats))).flatten(1)  # [Q, k * k]
-    taps = feats @ weight.permute(1, 2, 3, 0).reshape(c_in, k * k * c_out)  # [N, k * k * C_out]
-    taps = torch.cat([taps, taps.new_zeros(1, k * k * c_out)]).view((len(feats) + 1) * k * k, c_out)
-    # output cell q sums the rows src[q, tap] * k * k + tap of the [N + 1, k * k] tap table (one bag per cell,
-    # in tap order): no [Q, k * k, C_out] intermediate
-    value = F.embedding_bag(src * (k * k) + torch.arange(k * k, device=device), taps, mode="sum")  # [Q, C_out]
-    return target, value
+    return target, torch.where(ok, src, torch.full_like(src, num_rows)).flatten(1)  # [Q, k * k]
 
 
 def cells_of(x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """``[Q, C]`` the values of a ``[B, C, H, W]`` map at the flat cells ``target`` (``(b * H + row) * W + col``)."""
     _, _, H, W = x.shape
-    return gather_cells(x[:, None], target // (H * W), torch.zeros_like(target),
-                        torch.stack([(target // W) % H, target % W], -1))
+    return x.flatten(2)[target // (H * W), :, target % (H * W)]  # the targets are inside the map
 
 
 def scatter_cells(x: torch.Tensor, target: torch.Tensor, value: torch.Tensor) -> torch.Tensor:

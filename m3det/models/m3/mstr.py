@@ -5,7 +5,7 @@ Per trajectory, over its n steps (one attention sequence per trajectory, so obje
     X = F_s + p_t                        p_t = TimeEncoding(time offset)      [R, n, C]
     F_S = mean over valid steps of (X + MHA(X, X, X, key_padding_mask = invalid steps))   -> [R, C]
 
-(computed as mean(X) + W_o mean(heads) + b_o: :meth:`MSTR._mean_attention`).
+(computed as mean(X) + W_o mean(heads) + b_o: :func:`_mean_attention`).
 
 The time encoding is a small MLP of the step's time offset in seconds (Linear 1 -> C, ReLU, Linear C -> C).
 Invalid steps are neither attended to nor averaged; a trajectory without any valid step gives zeros. With
@@ -14,12 +14,14 @@ Invalid steps are neither attended to nor averaged; a trajectory without any val
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import nn
 
 from m3det.errors import ConfigError
 
-__all__ = ["TimeEncoding", "MSTR", "masked_mean"]
+__all__ = ["TimeEncoding", "MSTR", "masked_mean", "mstr_group"]
 
 
 def masked_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -57,38 +59,82 @@ class MSTR(nn.Module):
 
     def forward(self, features: torch.Tensor, time_offset: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """``features [R, n, C]``, ``time_offset [R, n]`` seconds, ``valid [R, n]`` bool -> ``[R, C]``."""
-        zero = features.new_zeros(())
-        x = torch.where(valid[..., None], features, zero)  # padded steps may hold anything
-        if self.attention is None:
-            return masked_mean(x, valid)
-        if x.shape[0] == 0:
-            return x.new_zeros(0, x.shape[-1])
-        t = torch.where(valid, time_offset, time_offset.new_zeros(()))
-        x = x + self.time(t).to(x.dtype)
-        return masked_mean(x, valid) + self._mean_attention(x, valid)
+        return mstr_group([self], [features], time_offset, valid)[0]
 
-    def _mean_attention(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """``[R, C]`` the mean over the valid steps of ``MHA(X, X, X)`` (keys: the valid steps), 0 where none is.
 
-        The output projection is affine and the mean linear, so the mean is taken first: the mean attention
-        weight of each key over the valid queries weighs its value once, and ``W_o`` projects one vector a
-        trajectory instead of n (the module's weights and result; n times fewer products after the softmax).
-        """
-        a = self.attention
-        R, n, C = x.shape
-        h = a.num_heads
-        d = C // h
-        qkv = torch.nn.functional.linear(x, a.in_proj_weight, a.in_proj_bias)
-        # the attention itself in at least float32 (as the fused kernel accumulates): half-precision products of
-        # large features would overflow
-        q, k, v = qkv.to(torch.promote_types(qkv.dtype, torch.float32)).view(R, n, 3, h, d).unbind(2)
-        # n is a handful of frames: broadcast products beat a batched matmul of R * h tiny matrices
-        scores = ((q * d**-0.5)[:, :, None] * k[:, None]).sum(-1)  # [R, n_query, n_key, h]
-        # A trajectory without valid steps would mask every key (NaN): let it attend to all; its weight is 0 below.
-        any_valid = valid.any(dim=1, keepdim=True)
-        scores = scores.masked_fill((~valid & any_valid)[:, None, :, None], float("-inf"))
-        w = valid.to(q.dtype) / valid.sum(1, keepdim=True).clamp(min=1).to(q.dtype)  # [R, n] query weights
-        key_weight = (scores.softmax(2) * w[:, :, None, None]).sum(1)  # [R, n_key, h]
-        heads = (key_weight[..., None] * v).sum(1).reshape(R, C).to(x.dtype)  # [R, h, d] -> [R, C]
-        out = torch.nn.functional.linear(heads, a.out_proj.weight, a.out_proj.bias)
-        return torch.where(any_valid, out, out.new_zeros(()))
+def mstr_group(modules: Sequence[MSTR], features: Sequence[torch.Tensor], time_offset: torch.Tensor,
+               valid: torch.Tensor) -> list[torch.Tensor]:
+    """``[m(x, time_offset, valid) for m, x in zip(modules, features)]`` for MSTRs of one trajectory batch (stage
+    2's local and global branches): those with attention run as one group, each operation batched over the G
+    modules' stacked weights (``[G, R, n, C]``; one operation where there were G, the same formula: the results
+    differ from separate calls by float rounding).
+
+    Args:
+        features: G tensors ``[R, n, C]``; ``time_offset [R, n]`` seconds; ``valid [R, n]`` bool.
+    """
+    out: list[torch.Tensor | None] = [None] * len(modules)
+    group = [i for i, m in enumerate(modules) if m.attention is not None]
+    for i, (m, x) in enumerate(zip(modules, features)):
+        if m.attention is None:
+            out[i] = masked_mean(x, valid)
+    shapes = {(modules[i].attention.num_heads, features[i].shape[-1]) for i in group}
+    for part in ([group] if len(shapes) == 1 else [[i] for i in group]):  # one group needs one shape
+        x = torch.stack([features[i] for i in part])  # [G, R, n, C]
+        for i, y in zip(part, _attend([modules[i] for i in part], x, time_offset, valid)):
+            out[i] = y
+    return out  # type: ignore[return-value]
+
+
+def _stacked(tensors: Sequence[torch.Tensor], transpose: bool = False) -> torch.Tensor:
+    return torch.stack([t.T if transpose else t for t in tensors])
+
+
+def _attend(modules: Sequence[MSTR], x: torch.Tensor, time_offset: torch.Tensor, valid: torch.Tensor
+            ) -> list[torch.Tensor]:
+    """The attention MSTRs over ``x [G, R, n, C]`` (module g reads ``x[g]``) -> G tensors ``[R, C]``."""
+    G, R, n, C = x.shape
+    if R == 0:
+        return [x.new_zeros(0, C) for _ in range(G)]
+    x = torch.where(valid[..., None], x, x.new_zeros(()))  # padded steps may hold anything
+    t = torch.where(valid, time_offset, time_offset.new_zeros(()))
+    # the time encodings: Linear(1 -> C), ReLU, Linear(C -> C) of each module, batched over the group
+    first = [m.time.mlp[0] for m in modules]
+    second = [m.time.mlp[2] for m in modules]
+    hidden = torch.relu(t[None, :, :, None] * _stacked([f.weight[:, 0] for f in first])[:, None, None]
+                        + _stacked([f.bias for f in first])[:, None, None])  # [G, R, n, C]
+    enc = torch.baddbmm(_stacked([s.bias for s in second])[:, None], hidden.reshape(G, R * n, C),
+                        _stacked([s.weight for s in second], transpose=True))
+    x = x + enc.view(G, R, n, C).to(x.dtype)
+    mean = masked_mean(x.reshape(G * R, n, C), valid.repeat(G, 1))  # [G * R, C]
+    return list((mean + _mean_attention(modules, x, valid)).view(G, R, C).unbind(0))
+
+
+def _mean_attention(modules: Sequence[MSTR], x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``[G * R, C]`` the mean over the valid steps of each module's ``MHA(X, X, X)`` on ``x [G, R, n, C]``
+    (keys: the valid steps), 0 where none is.
+
+    The output projection is affine and the mean linear, so the mean is taken first: the mean attention
+    weight of each key over the valid queries weighs its value once, and ``W_o`` projects one vector a
+    trajectory instead of n (the module's weights and result; n times fewer products after the softmax).
+    """
+    attn = [m.attention for m in modules]
+    G, R, n, C = x.shape
+    h = attn[0].num_heads
+    d = C // h
+    qkv = torch.baddbmm(_stacked([a.in_proj_bias for a in attn])[:, None].to(x.dtype), x.reshape(G, R * n, C),
+                        _stacked([a.in_proj_weight for a in attn], transpose=True).to(x.dtype))
+    # the attention itself in at least float32 (as the fused kernel accumulates): half-precision products of
+    # large features would overflow
+    q, k, v = qkv.to(torch.promote_types(qkv.dtype, torch.float32)).view(G * R, n, 3, h, d).unbind(2)
+    valid = valid.repeat(G, 1)  # [G * R, n]
+    # n is a handful of frames: broadcast products beat a batched matmul of R * h tiny matrices
+    scores = ((q * d**-0.5)[:, :, None] * k[:, None]).sum(-1)  # [G * R, n_query, n_key, h]
+    # A trajectory without valid steps would mask every key (NaN): let it attend to all; its weight is 0 below.
+    any_valid = valid.any(dim=1, keepdim=True)
+    scores = scores.masked_fill((~valid & any_valid)[:, None, :, None], float("-inf"))
+    w = valid.to(q.dtype) / valid.sum(1, keepdim=True).clamp(min=1).to(q.dtype)  # [G * R, n] query weights
+    key_weight = (scores.softmax(2) * w[:, :, None, None]).sum(1)  # [G * R, n_key, h]
+    heads = (key_weight[..., None] * v).sum(1).reshape(G, R, C).to(x.dtype)  # [G, R, h, d] -> [G, R, C]
+    out = torch.baddbmm(_stacked([a.out_proj.bias for a in attn])[:, None].to(x.dtype), heads,
+                        _stacked([a.out_proj.weight for a in attn], transpose=True).to(x.dtype))
+    return torch.where(any_valid, out.reshape(G * R, C), out.new_zeros(()))

@@ -23,7 +23,7 @@ from m3det.models.m3.crop import crop_trajectories
 from m3det.models.m3.fusion import TemporalFusion
 from m3det.models.m3.goa import GOA, candidate_features, candidate_set
 from m3det.models.m3.lga import LGA
-from m3det.models.m3.mstr import MSTR
+from m3det.models.m3.mstr import MSTR, mstr_group
 from m3det.models.m3.radar_aware import RadarAwareEncoder
 from m3det.structures import DetectionLosses, Detections, HistoryRadar, TrajectoryBatch, TrajectoryCrops
 
@@ -110,7 +110,7 @@ class SecondStage(nn.Module):
     def aggregate(self, steps: torch.Tensor, traj: TrajectoryBatch) -> list[torch.Tensor]:
         """MSTR over the steps of :meth:`step_features`' ``[R, n, K * C_g]``: ``[F_S^L, F_S^G]``, each ``[R, C_g]``."""
         mstr = [m for m in (self.mstr_local, self.mstr_global) if m is not None]
-        return [m(x, traj.time_offset, traj.ref_valid) for m, x in zip(mstr, steps.split(self.channels, dim=-1))]
+        return mstr_group(mstr, steps.split(self.channels, dim=-1), traj.time_offset, traj.ref_valid)
 
     def temporal_features(self, traj: TrajectoryBatch, crops: TrajectoryCrops, radar: HistoryRadar | None = None,
                           pillar_map: torch.Tensor | None = None) -> list[torch.Tensor]:
@@ -134,14 +134,29 @@ class SecondStage(nn.Module):
         """
         if steps is None:
             steps = self.step_features(traj, crops, radar, pillar_map)
-        temporal = self.aggregate(steps, traj)
-        if self.fusion.scope == "tracks" and (base is not None or not self.training):
-            target, value = self.fusion.at_cells(current_global, temporal, traj)
+        if self.fusion.scope == "tracks" and (base is not None or not self.training):  # sparse_inference's case too
+            target, value = self.fused_cells(current_global, traj, steps=steps)
             if base is not None:
                 return self.head.at_cells(value, target, base)
             # inference: the head over F_G,t, then over the fused cells in place (no fused copy of the map)
             return self.head.at_cells(value, target, self.head(current_global), in_place=True)
-        return self.head(self.fusion(current_global, temporal, traj))
+        return self.head(self.fusion(current_global, self.aggregate(steps, traj), traj))
+
+    def sparse_inference(self, base: HeadPredictions | None) -> bool:
+        """Whether :meth:`fused_cells` and :meth:`detect_cells` give :meth:`detect` of :meth:`forward` for a call
+        with this ``base``: at inference with ``fusion_scope: tracks`` and no head predictions to reuse."""
+        return self.fusion.scope == "tracks" and base is None and not self.training
+
+    def fused_cells(self, current_global: torch.Tensor, traj: TrajectoryBatch, crops: TrajectoryCrops | None = None,
+                    radar: HistoryRadar | None = None, pillar_map: torch.Tensor | None = None,
+                    steps: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``fusion_scope: tracks``: the fused map where it differs from F_G,t, ``(target [Q], value [Q, C])``
+        (:meth:`TemporalFusion.at_cells`); arguments as :meth:`forward`."""
+        if self.fusion.scope != "tracks":
+            raise ValueError("fused_cells needs model.stage2.fusion_scope: tracks")
+        if steps is None:
+            steps = self.step_features(traj, crops, radar, pillar_map)
+        return self.fusion.at_cells(current_global, self.aggregate(steps, traj), traj)
 
     def loss(self, pred: HeadPredictions, gt_boxes: torch.Tensor, gt_labels: torch.Tensor,
              gt_valid: torch.Tensor) -> DetectionLosses:
@@ -154,8 +169,17 @@ class SecondStage(nn.Module):
         stage 2's boxes are the output and feed nothing. Greedy NMS keeps a box by looking only at higher-scoring
         boxes, so the boxes above ``score_threshold`` are the same either way, and NMS skips the many low ones.
         """
-        thr = self.head.cfg.score_threshold if score_threshold is None else score_threshold
-        return self.head.detect(pred, thr)
+        return self.head.detect(pred, self._output_threshold(score_threshold))
+
+    def _output_threshold(self, score_threshold: float | None) -> float:
+        return self.head.cfg.score_threshold if score_threshold is None else score_threshold
+
+    def detect_cells(self, current_global: torch.Tensor, cells: tuple[torch.Tensor, torch.Tensor],
+                     score_threshold: float | None = None) -> Detections:
+        """:meth:`detect` of :meth:`forward`'s inference predictions from F_G,t ``[B, C, H, W]`` and
+        :meth:`fused_cells`: the head's box and direction outputs only where an anchor passes the threshold
+        (:meth:`AnchorHead.detect_map`), the same detections up to float rounding."""
+        return self.head.detect_map(current_global, self._output_threshold(score_threshold), cells)
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per module (the enabled ones) and ``total``."""

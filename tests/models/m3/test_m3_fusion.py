@@ -1,6 +1,7 @@
 """Reprojection onto the current BEV (centre cell / box footprint, score wins a shared cell) and the CBR fusion."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -362,3 +363,68 @@ def test_a_fusion_without_the_current_map_needs_the_residual():
 
     with pytest.raises(ConfigError, match="fusion_identity_init"):
         load("synthetic", ["model.stage2.fusion_current=false", "model.stage2.fusion_identity_init=false"])
+
+
+def _random_tracks(g: torch.Generator, R: int, on_edges: bool) -> TrajectoryBatch:
+    """Random tracks on a 32 x 32 grid of 0.5 m, some beyond it; ``on_edges``: yaws of 0 / pi/2, centres and half
+    sizes on multiples of 0.25 m, so box edges pass exactly through cell centres (the test's ``<=`` ties)."""
+    if on_edges:
+        xy = torch.randint(-4, 68, (R, 2), generator=g).double() * 0.25
+        lw = torch.randint(1, 12, (R, 2), generator=g).double() * 0.5
+        yaw = torch.randint(0, 4, (R,), generator=g).double() * (math.pi / 2)
+    else:
+        xy = torch.rand(R, 2, generator=g, dtype=torch.float64) * 18 - 1
+        lw = torch.rand(R, 2, generator=g, dtype=torch.float64) * 5 + 0.1
+        yaw = (torch.rand(R, generator=g, dtype=torch.float64) * 2 - 1) * math.pi
+    boxes = torch.cat([xy, torch.zeros(R, 1, dtype=torch.float64), lw, torch.ones(R, 1, dtype=torch.float64),
+                       yaw[:, None]], 1).float()
+    centre = torch.stack([torch.floor((boxes[:, 1] + 0.0) / 0.5), torch.floor(boxes[:, 0] / 0.5)], 1).long()
+    scores = torch.randint(0, 5, (R,), generator=g).float() / 4  # ties: the lower index wins
+    batch = torch.randint(0, 2, (R,), generator=g)
+    z = torch.zeros
+    return TrajectoryBatch(batch, z(R, 1, dtype=torch.long), z(R, 1, 2, dtype=torch.long),
+                           torch.ones(R, 1, dtype=torch.bool), z(R, 1, 1, 2, dtype=torch.long),
+                           z(R, 1, 1, dtype=torch.bool), z(R, 1), scores, centre, boxes).check()
+
+
+@pytest.mark.parametrize("on_edges", [False, True])
+@pytest.mark.parametrize("footprint", [False, True])
+def test_compiled_reprojection_cells_are_the_torch_ones(on_edges, footprint):
+    """The CPU's compiled plan (cell_plans.py) against the torch formulation the GPU runs: the same cells, winners
+    and order, on random tracks and on boxes whose edges pass through cell centres."""
+    from m3det.models.m3 import fusion as FU
+
+    square = BEVGrid.from_range([0.0, 0.0, -3.0, 16.0, 16.0, 2.0], [0.5, 0.5])
+    offset = BEVGrid.from_range([-3.2, -7.5, -3.0, 12.8, 8.5, 2.0], [0.4, 0.25])  # 40 x 64, origin below zero
+    g = torch.Generator().manual_seed(11 + on_edges)
+    for trial in range(60):
+        grid = square if trial % 2 else offset
+        traj = _random_tracks(g, int(torch.randint(0, 25, (1,), generator=g)), on_edges)
+        R = traj.num_trajectories
+        order = torch.sort(-traj.track_score.double(), stable=True).indices
+        priority = torch.empty(R, dtype=torch.int64)
+        priority[order] = R - torch.arange(R)
+        got = FU._reprojection_cells_compiled(traj, grid, 2, footprint, priority)
+        want = FU._reprojection_cells_torch(traj, grid, 2, footprint, priority)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), trial
+        assert got[0].dtype == got[1].dtype == torch.int64
+    three = _random_tracks(g, 3, on_edges)
+    bad = replace(three, batch_index=torch.full_like(three.batch_index, 2))
+    with pytest.raises(ValueError, match="batch_index"):
+        FU.reprojection_cells(bad, square, 2, footprint)  # numba checks no bounds: the caller does
+
+
+@pytest.mark.parametrize("k", [1, 3, 5])
+def test_compiled_sparse_conv_plan_is_the_torch_one(k):
+    from m3det.models.m3 import fusion as FU
+    from m3det.models.m3.cell_plans import sparse_conv_plan_np
+
+    g = torch.Generator().manual_seed(k)
+    for trial in range(30):
+        H, W, B = int(torch.randint(1, 9, (1,), generator=g)), int(torch.randint(1, 9, (1,), generator=g)), 2
+        P = int(torch.randint(0, B * H * W + 1, (1,), generator=g))
+        cell = torch.randperm(B * H * W, generator=g)[:P]
+        rows = torch.randint(0, 4, (P,), generator=g)
+        want = FU._sparse_conv_plan_torch(cell, rows, 4, (H, W), B, k)
+        got = sparse_conv_plan_np(cell.numpy(), rows.numpy(), 4, (H, W), B, k)
+        assert np.array_equal(got[0], want[0].numpy()) and np.array_equal(got[1], want[1].numpy()), trial

@@ -96,3 +96,25 @@ def test_half_precision_features_do_not_overflow_the_attention():
     assert got.dtype == torch.float16 and torch.isfinite(got).all()
     torch.testing.assert_close(got.float(), want, rtol=2e-2, atol=2.0)
     assert torch.all(got[2] == 0)
+
+
+def test_a_group_of_modules_is_each_module_on_its_own():
+    """mstr_group (stage 2's two branches in one batch of operations): each output is its own module's formula,
+    with modules of different weights, one without attention, and one of another head count (its own group)."""
+    from m3det.models.m3.mstr import mstr_group
+
+    torch.manual_seed(1)
+    mods = [MSTR(8, 2).double(), MSTR(8, 2).double(), MSTR(8, 2, attention=False).double(), MSTR(8, 4).double()]
+    xs = [torch.randn(3, 5, 8, dtype=torch.float64) for _ in mods]
+    t = -0.1 * torch.arange(5, dtype=torch.float64).flip(0).expand(3, 5)
+    valid = torch.tensor([[1, 1, 1, 1, 1], [0, 1, 0, 1, 1], [0, 0, 0, 0, 0]], dtype=torch.bool)
+    for subset in ([0, 1], [0, 1, 2, 3], [3, 1]):
+        out = mstr_group([mods[i] for i in subset], [xs[i] for i in subset], t, valid)
+        for i, y in zip(subset, out):
+            assert y.shape == (3, 8)
+            torch.testing.assert_close(y[2], torch.zeros(8, dtype=torch.float64))  # no valid step
+            for r in range(2):
+                want = (xs[i][r][valid[r]].mean(0) if mods[i].attention is None
+                        else manual_mstr(mods[i], xs[i][r], t[r], valid[r]))
+                torch.testing.assert_close(y[r], want)
+    assert mstr_group(mods[:2], [x[:0] for x in xs[:2]], t[:0], valid[:0])[0].shape == (0, 8)

@@ -244,3 +244,11 @@ def test_tracks_scope_in_eval_mode_never_builds_the_fused_map(tiny, make_traject
     assert not torch.allclose(pred.cls_logits, model.head(fg[:, -1]).cls_logits)  # the tracks changed something
     for name in ("cls_logits", "box_deltas", "dir_logits"):
         torch.testing.assert_close(getattr(pred, name), getattr(dense, name), rtol=1e-5, atol=1e-5)
+    # detect_cells: the same detections without the head's boxes over the whole map
+    with torch.no_grad():
+        got = model.detect_cells(fg[:, -1], model.fused_cells(fg[:, -1], traj, crops, radar), 0.05)
+    want = model.detect(dense, 0.05)
+    assert len(want) > 0 and len(got) == len(want)
+    torch.testing.assert_close(got.scores, want.scores, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(got.boxes, want.boxes, rtol=1e-5, atol=1e-5)
+    assert torch.equal(got.labels, want.labels) and torch.equal(got.batch_index, want.batch_index)
