@@ -28,3 +28,19 @@ def test_another_seed_gives_another_run(tiny_data, tmp_path):
         train(cfg, tiny_data, tmp_path / f"s{seed}", progress=False, print_summary=False)
         states.append(read_checkpoint(tmp_path / f"s{seed}" / "checkpoints" / "last.pt")["model"])
     assert any(not torch.equal(v, states[1][k]) for k, v in states[0].items() if v.is_floating_point())
+
+
+def test_two_threads_train_the_same_weights_twice(tiny_data, tmp_path):
+    """The demo trains with two torch threads: a fixed thread count still gives the same weights run to run."""
+    runs = []
+    before = torch.get_num_threads()
+    try:
+        for k in range(2):
+            cfg = config.load("tiny", [*RUN, "training.num_threads=2", "training.max_steps=6"])
+            train(cfg, tiny_data, tmp_path / f"t{k}", progress=False, print_summary=False)
+            runs.append(read_checkpoint(tmp_path / f"t{k}" / "checkpoints" / "last.pt")["model"])
+    finally:
+        torch.set_num_threads(before)
+    assert any(v.is_floating_point() and v.abs().sum() > 0 for v in runs[0].values())
+    for k, v in runs[0].items():
+        assert torch.equal(v, runs[1][k]), k
