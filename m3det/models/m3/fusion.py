@@ -114,18 +114,21 @@ def _reprojection_cells_compiled(traj: TrajectoryBatch, grid: BEVGrid, batch_siz
                                  priority: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     from m3det.models.m3.cell_plans import footprint_plan_np  # numba: compiled at the first call
 
+    _check_range(traj.batch_index, batch_size, "TrajectoryBatch.batch_index")
     b = traj.current_box.detach().to(torch.float64)
-    if len(b) and not (0 <= int(traj.batch_index.min()) and int(traj.batch_index.max()) < batch_size):
-        raise ValueError(f"TrajectoryBatch.batch_index: expected values in [0, {batch_size}) (numba checks no bounds)")
     half = _footprint_half(b, grid) if footprint and len(b) else 0
-    yaw = b[:, 6]
-    cos, sin = torch.cos(yaw), torch.sin(yaw)  # torch's, as footprint_cells uses them
-    cell, track = footprint_plan_np(*(v.contiguous().numpy() for v in (b[:, 0], b[:, 1], b[:, 3], b[:, 4], cos, sin)),
-                                    *(v.contiguous().numpy() for v in (traj.current_index[:, 0],
-                                                                       traj.current_index[:, 1],
-                                                                       traj.batch_index, priority)),
-                                    footprint, half, grid.shape, (grid.x0, grid.y0), (grid.dx, grid.dy), batch_size)
+    cos, sin = torch.cos(b[:, 6]), torch.sin(b[:, 6])  # torch's, as footprint_cells uses them
+    columns = (b[:, 0], b[:, 1], b[:, 3], b[:, 4], cos, sin, traj.current_index[:, 0], traj.current_index[:, 1],
+               traj.batch_index, priority)
+    cell, track = footprint_plan_np(*(v.contiguous().numpy() for v in columns), footprint, half, grid.shape,
+                                    (grid.x0, grid.y0), (grid.dx, grid.dy), batch_size)
     return torch.from_numpy(cell), torch.from_numpy(track)
+
+
+def _check_range(index: torch.Tensor, size: int, name: str) -> None:
+    """Raise ValueError unless every value of ``index`` is in ``[0, size)``: the compiled plans check no bounds."""
+    if len(index) and not (0 <= int(index.min()) and int(index.max()) < size):
+        raise ValueError(f"{name}: expected values in [0, {size})")
 
 
 def _reprojection_cells_torch(traj: TrajectoryBatch, grid: BEVGrid, batch_size: int, footprint: bool,
@@ -290,8 +293,7 @@ def sparse_conv(feats: torch.Tensor, cell: torch.Tensor, weight: torch.Tensor, s
     if cell.device.type == "cpu":
         from m3det.models.m3.cell_plans import sparse_conv_plan_np  # numba: compiled at the first call
 
-        if len(cell) and not (0 <= int(cell.min()) and int(cell.max()) < batch_size * shape[0] * shape[1]):
-            raise ValueError(f"sparse_conv: cells must be in [0, {batch_size * shape[0] * shape[1]})")
+        _check_range(cell, batch_size * shape[0] * shape[1], "sparse_conv: cell")
         target, src = (torch.from_numpy(a) for a in sparse_conv_plan_np(
             cell.numpy(), (torch.arange(len(cell)) if rows is None else rows).numpy(), len(feats), shape,
             batch_size, k))

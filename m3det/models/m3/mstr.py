@@ -97,14 +97,8 @@ def _attend(modules: Sequence[MSTR], x: torch.Tensor, time_offset: torch.Tensor,
         return [x.new_zeros(0, C) for _ in range(G)]
     x = torch.where(valid[..., None], x, x.new_zeros(()))  # padded steps may hold anything
     t = torch.where(valid, time_offset, time_offset.new_zeros(()))
-    # the time encodings: Linear(1 -> C), ReLU, Linear(C -> C) of each module, batched over the group
-    first = [m.time.mlp[0] for m in modules]
-    second = [m.time.mlp[2] for m in modules]
-    hidden = torch.relu(t[None, :, :, None] * _stacked([f.weight[:, 0] for f in first])[:, None, None]
-                        + _stacked([f.bias for f in first])[:, None, None])  # [G, R, n, C]
-    enc = torch.baddbmm(_stacked([s.bias for s in second])[:, None], hidden.reshape(G, R * n, C),
-                        _stacked([s.weight for s in second], transpose=True))
-    x = x + enc.view(G, R, n, C).to(x.dtype)
+    enc = torch.stack([m.time(t) for m in modules])  # [G, R, n, C] each module's own time encoding
+    x = x + enc.to(x.dtype)
     mean = masked_mean(x.reshape(G * R, n, C), valid.repeat(G, 1))  # [G * R, C]
     return list((mean + _mean_attention(modules, x, valid)).view(G, R, C).unbind(0))
 
