@@ -252,6 +252,10 @@ class Stage2Config(_Strict):
     """The local branch (LGA -> F_S^L); off drops it."""
     use_mstr: bool = True
     """Attention over the frames; off: the plain mean of the valid frames' features."""
+    step_score: bool = False
+    """MSTR's time encoding also reads the track's score in each step's frame (the matched stage-1 detection's,
+    near 0 where the track coasted): how surely stage 1 saw the object in each frame, which the history crops
+    carry only implicitly (an addition to the paper; needs ``use_mstr``)."""
     multi_hypothesis: bool = True
     """GOA over the candidate proposals; false: the reference position alone (single hypothesis)."""
     position_embedding: bool = True
@@ -284,6 +288,12 @@ class Stage2Config(_Strict):
     ``tracks``, only the cells within the convolution's reach of a reprojected track, every other cell keeping
     F_G,t as it is, so stage 2 changes only what trajectories touch (and streaming, with the head frozen, re-runs
     the head only on those cells)."""
+    stage1_outside_tracks: bool = False
+    """With ``fusion_scope: tracks``: every anchor outside the fused cells keeps stage 1's own prediction (stage 1's
+    head on F_G,t), in training as in streaming, so a trained stage-2 head changes only the detections near the
+    trajectories. Without it the retrained head also re-scores the rest of the map, where it was fitted to cached
+    training frames that stage 1 fits far better than unseen ones (control (a) loses accuracy that way); with it
+    the loss reaches the head through the fused cells' anchors alone. No effect with ``train_head: false``."""
     train_head: bool = True
     """Train stage 2's anchor head (initialised from stage 1's); false keeps stage 1's head frozen, so stage 2 can
     change the detections only through the fused map (a retrained head alone can lift a weak stage 1: control (b))."""
@@ -300,6 +310,8 @@ class Stage2Config(_Strict):
     def _branches(self) -> "Stage2Config":
         if not (self.use_goa or self.use_lga):
             raise ValueError("use_goa and use_lga are both false: stage 2 needs at least one feature branch")
+        if self.stage1_outside_tracks and self.fusion_scope != "tracks":
+            raise ValueError("stage1_outside_tracks needs fusion_scope: tracks (with map, every cell is fused)")
         if not (self.fusion_current or self.fusion_identity_init):
             raise ValueError("fusion_current false needs fusion_identity_init true: without the residual the fused "
                              "map would lose F_G,t")

@@ -345,6 +345,8 @@ class TrajectoryBatch:
         current_index: ``[R, 2]`` int64 ``I_BEV,t``: the current box centre's cell on the current F_G grid.
         current_box: ``[R, 7]`` float32 current box in the current (augmented) radar frame.
         track_id: ``[R]`` int64 tracker ids, or None.
+        step_score: ``[R, n]`` float32 the track's score in each step's frame (the matched detection's score; ×
+            ``tracking.score_decay`` per frame it coasted, so near 0 then), 0 at invalid steps; or None.
     """
 
     batch_index: torch.Tensor
@@ -358,9 +360,11 @@ class TrajectoryBatch:
     current_index: torch.Tensor
     current_box: torch.Tensor
     track_id: torch.Tensor | None = None
+    step_score: torch.Tensor | None = None
 
     _TENSORS = ("batch_index", "history_slot", "ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset",
-                "track_score", "current_index", "current_box", "track_id")
+                "track_score", "current_index", "current_box", "track_id", "step_score")
+    _OPTIONAL = ("track_id", "step_score")
 
     @property
     def num_trajectories(self) -> int:
@@ -388,6 +392,8 @@ class TrajectoryBatch:
         }
         if self.track_id is not None:
             want["track_id"] = ((R,), "int")
+        if self.step_score is not None:
+            want["step_score"] = ((R, n), "float")
         for name, (shape, kind) in want.items():
             t = getattr(self, name)
             ok_kind = {"int": t.dtype in (torch.int32, torch.int64), "bool": t.dtype == torch.bool,
@@ -397,12 +403,13 @@ class TrajectoryBatch:
                                  f"{list(t.shape)}")
         return self
 
-    _STEP_FIELDS = ("history_slot", "ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset")
+    _STEP_FIELDS = ("history_slot", "ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset", "step_score")
 
     def steps(self, index: slice) -> "TrajectoryBatch":
         """The same trajectories over the steps ``index`` selects (a slice of the n axis); e.g. ``slice(-1, None)``,
         the current step alone: what streaming runs the per-step branches on (earlier steps' are kept)."""
-        return replace(self, **{k: getattr(self, k)[:, index] for k in self._STEP_FIELDS})
+        return replace(self, **{k: getattr(self, k)[:, index] for k in self._STEP_FIELDS
+                                if getattr(self, k) is not None})
 
     @classmethod
     def empty(cls, num_steps: int, max_candidates: int, device: torch.device | str = "cpu") -> "TrajectoryBatch":
@@ -413,7 +420,8 @@ class TrajectoryBatch:
             return torch.zeros(*shape, dtype=dtype, device=device)
 
         return cls(z(0), z(0, n), z(0, n, 2), z(0, n, dtype=torch.bool), z(0, n, M, 2), z(0, n, M, dtype=torch.bool),
-                   z(0, n, dtype=torch.float32), z(0, dtype=torch.float32), z(0, 2), z(0, 7, dtype=torch.float32))
+                   z(0, n, dtype=torch.float32), z(0, dtype=torch.float32), z(0, 2), z(0, 7, dtype=torch.float32),
+                   step_score=z(0, n, dtype=torch.float32))
 
 
 @dataclass

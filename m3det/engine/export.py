@@ -309,7 +309,8 @@ class Stage2Graph(_Graph):
     Inputs (``R`` trajectories of ``n`` steps, ``M`` candidates, F_G grid ``H x W``; which appear depends on the
     stage-2 switches):
         current_global ``[B, C, H, W]``; ref_index ``[R, n, 2]`` int64, ref_valid ``[R, n]`` bool, cand_index
-        ``[R, n, M, 2]`` int64, cand_valid ``[R, n, M]`` bool, time_offset ``[R, n]`` (TrajectoryBatch fields);
+        ``[R, n, M, 2]`` int64, cand_valid ``[R, n, M]`` bool, time_offset ``[R, n]``, step_score ``[R, n]``
+        (``model.stage2.step_score``) (TrajectoryBatch fields);
         ref_global ``[R, n, C]``, cand_global ``[R, n, M, C]`` (multi-hypothesis GOA), ref_window
         ``[R, n, C_l, 2K, 2K]`` (LGA) (TrajectoryCrops fields); radar_points ``[P, F_r]``, radar_point_pillar
         ``[P]``, radar_pillar_coords ``[K, 3]`` (frame, row, col) and radar_patch_pillar ``[R, n, M', k, k]`` int64
@@ -330,13 +331,15 @@ class Stage2Graph(_Graph):
                              *(["temporal_global"] if model.goa is not None else [])]
         self.multi = model.goa is not None and model.cfg.multi_hypothesis
         self.radar = model.radar_encoder is not None
+        self.step_score = model.cfg.step_score
         self.input_names = ["current_global", "ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset",
-                            "ref_global", *(["cand_global"] if self.multi else []),
+                            *(["step_score"] if self.step_score else []), "ref_global", *(["cand_global"] if self.multi else []),
                             *(["ref_window"] if model.lga is not None else []),
                             *(["radar_points", "radar_point_pillar", "radar_pillar_coords", "radar_patch_pillar"]
                               if self.radar else []),
                             "fusion_cell", "fusion_track"]
-        per_traj = ("ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset", "ref_global", "cand_global",
+        per_traj = ("ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset", "step_score", "ref_global",
+                    "cand_global",
                     "ref_window", "radar_patch_pillar", "temporal_local", "temporal_global")
         per_sample = ("current_global", "cls_logits", "box_deltas", "dir_logits")
         self.dynamic = {**{n: {0: "B"} for n in per_sample}, **{n: {0: "R"} for n in per_traj},
@@ -351,6 +354,10 @@ class Stage2Graph(_Graph):
         feeds = {"current_global": ex.current_global, "ref_index": traj.ref_index, "ref_valid": traj.ref_valid,
                  "cand_index": traj.cand_index, "cand_valid": traj.cand_valid, "time_offset": traj.time_offset,
                  "ref_global": crops.ref_global}
+        if self.step_score:
+            if traj.step_score is None:
+                raise ValueError("MSTR with model.stage2.step_score needs TrajectoryBatch.step_score")
+            feeds["step_score"] = traj.step_score
         if self.multi:
             if crops.cand_global is None:
                 raise ValueError("multi-hypothesis GOA needs TrajectoryCrops.cand_global")
@@ -400,7 +407,7 @@ class Stage2Graph(_Graph):
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         x = self.named(inputs)
         m = self.model
-        valid, t = x["ref_valid"], x["time_offset"]
+        valid, t, score = x["ref_valid"], x["time_offset"], x.get("step_score")
         R = valid.shape[0]
         zero_i = x["ref_index"].new_zeros(())
         # Only the candidate fields are read by candidate_set; the others are placeholders of the right shape.
@@ -411,7 +418,7 @@ class Stage2Graph(_Graph):
         crops = TrajectoryCrops(x["ref_global"], x.get("cand_global"), x.get("ref_window"))
         temporal = []
         if m.lga is not None:
-            temporal.append(m.mstr_local(m.lga(crops.ref_global, crops.ref_window, valid), t, valid))
+            temporal.append(m.mstr_local(m.lga(crops.ref_global, crops.ref_window, valid), t, valid, score))
         if m.goa is not None:
             index, slot_valid = candidate_set(traj, m.cfg.multi_hypothesis)
             feats = candidate_features(crops, m.cfg.multi_hypothesis)
@@ -424,7 +431,7 @@ class Stage2Graph(_Graph):
                 # [R, n, M', k, k, C_r] -> [R, n, M', C_r, k, k]; explicit dims (ONNX Transpose takes no negatives)
                 patch = table[x["radar_patch_pillar"]].permute(0, 1, 2, 5, 3, 4)
                 f_r = torch.relu(torch.einsum("...chw,ochw->...o", patch, enc.context.weight) + enc.context.bias)
-            temporal.append(m.mstr_global(m.goa(feats, index, slot_valid, f_r), t, valid))
+            temporal.append(m.mstr_global(m.goa(feats, index, slot_valid, f_r), t, valid, score))
         current = x["current_global"]
         B = current.shape[0]
         H, W = m.fusion.grid.shape
@@ -517,7 +524,7 @@ def stage2_example(cfg: Config, model: SecondStage, seed: int, batch_size: int, 
         cand_index=cells(R, n, M), cand_valid=torch.rand(R, n, M, generator=g) < EXAMPLE_CANDIDATE_PROB,
         time_offset=-period * torch.arange(n, dtype=torch.float32).expand(R, n).clone(),
         track_score=torch.rand(R, generator=g), current_index=spec.global_grid.clamped_cell_of(box[:, 0], box[:, 1]),
-        current_box=box).check()
+        current_box=box, step_score=torch.rand(R, n, generator=g)).check()
     radar = None
     if model.radar_encoder is not None:
         P = B * S * points_per_frame

@@ -40,7 +40,7 @@ from m3det.tracking.records import RecordHistory
 __all__ = ["CellTable", "crops_from_cache", "history_cycle", "shuffle_history", "hide_current_frame",
            "shuffle_generator", "Stage2Sample", "Stage2Batch", "Stage2Dataset", "collate_stage2"]
 
-_HISTORY_FIELDS = ("history_slot", "ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset")
+_HISTORY_FIELDS = ("history_slot", "ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset", "step_score")
 """The per-step ``[R, n, ...]`` fields of a trajectory that control (c) hands from one track to another."""
 
 
@@ -130,7 +130,7 @@ def shuffle_history(traj: TrajectoryBatch, crops: TrajectoryCrops, generator: to
                     ) -> tuple[TrajectoryBatch, TrajectoryCrops]:
     """Control (c), ``model.stage2.control_shuffle_history``: trajectory ``r`` reads the history steps (all but the
     current step ``n - 1``) of trajectory ``history_cycle(...)[r]`` of the same sample -- positions, masks, slots,
-    time offsets and crops -- and keeps its own current step, current box, cell, score and id."""
+    time offsets, step scores and crops -- and keeps its own current step, current box, cell, score and id."""
     if traj.num_trajectories < 2 or traj.num_steps < 2:
         return traj, crops
     src = history_cycle(traj.batch_index, generator)

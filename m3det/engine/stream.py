@@ -199,7 +199,11 @@ class M3Detector(nn.Module):
             from m3det.engine.stage2_data import hide_current_frame
 
             current, crops, _ = hide_current_frame(current, batch.traj, crops, self.stage2.fusion.grid, dropout)
-        return self.stage2(current, batch.traj, crops, batch.radar)
+        base = None
+        if self.cfg.model.stage2.stage1_outside_tracks:  # stage 1's predictions wherever no track is fused
+            with torch.no_grad():
+                base = self.stage1.head(current)
+        return self.stage2(current, batch.traj, crops, batch.radar, base=base)
 
     # ----------------------------------------------------------------------------------------- streaming
     def reset(self) -> None:
@@ -270,7 +274,7 @@ class M3Detector(nn.Module):
                 traj, crops = shuffle_history(traj, crops, shuffle_generator(self.cfg.training.seed, frame.frame_id))
                 now, radar_maps = traj, st.bank.radar_maps()
         with t("stage 2"):
-            base = output.predictions if st.shares_head else None
+            base = output.predictions if st.shares_head or self.cfg.model.stage2.stage1_outside_tracks else None
             steps = self.stage2.step_features(now, crops, pillar_map=radar_maps)
             if keep:
                 st.bank.keep_steps(traj.track_id, steps[:, 0])

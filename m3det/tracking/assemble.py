@@ -82,6 +82,7 @@ def assemble_trajectories(history: TrackHistory, cfg, num_steps: int, batch_inde
     cand_index = np.full((R, n, M, 2), PAD_INDEX, dtype=np.int64)
     cand_valid = np.zeros((R, n, M), dtype=bool)
     time_offset = np.zeros((R, n), dtype=np.float64)
+    step_score = np.zeros((R, n), dtype=np.float64)
     first = len(records) - n  # record of step 0 (negative: steps before the history)
     for step in range(max(0, -first), n):
         k = first + step
@@ -99,6 +100,7 @@ def assemble_trajectories(history: TrackHistory, cfg, num_steps: int, batch_inde
         c_idx = rec.cand_index[pos, :m]  # [R, m, 2]
         c_ok = rec.cand_mask[pos, :m] & rec.cand_in_grid[pos, :m] & valid[:, None]
         ref_valid[:, step] = valid
+        step_score[valid, step] = rec.scores[pos[valid]]
         ref_index[valid, step] = rec.ref_index[pos[valid]]
         cand_index[:, step, :m] = np.where(c_ok[..., None], c_idx, PAD_INDEX)
         cand_valid[:, step, :m] = c_ok
@@ -122,21 +124,25 @@ def assemble_trajectories(history: TrackHistory, cfg, num_steps: int, batch_inde
         current_index=t(cur.ref_index[rows], torch.int64),
         current_box=t(cur.boxes_ego[rows], torch.float32),
         track_id=t(ids, torch.int64),
+        step_score=t(step_score, torch.float32),
     ).check()
 
 
 def cat_trajectories(parts: Sequence[TrajectoryBatch]) -> TrajectoryBatch:
     """One batch from per-sample batches (each made with its own ``batch_index``), fields concatenated over R.
 
-    All parts need the same n, M and device; ``track_id`` is kept only when every part has it.
+    All parts need the same n, M and device; ``track_id`` and ``step_score`` are kept only when every part has them.
     """
     if not parts:
         raise ValueError("cat_trajectories needs at least one part")
     shapes = {(p.num_steps, p.max_candidates) for p in parts}
     if len(shapes) != 1:
         raise ValueError(f"cannot concatenate trajectories with different (n, M): {sorted(shapes)}")
-    names = [k for k in TrajectoryBatch._TENSORS if k != "track_id"]
-    out = {k: torch.cat([getattr(p, k) for p in parts]) for k in names}
-    ids = [p.track_id for p in parts]
-    out["track_id"] = None if any(i is None for i in ids) else torch.cat(ids)
+    out = {}
+    for k in TrajectoryBatch._TENSORS:
+        values = [getattr(p, k) for p in parts]
+        if k in TrajectoryBatch._OPTIONAL and any(v is None for v in values):
+            out[k] = None
+        else:
+            out[k] = torch.cat(values)
     return TrajectoryBatch(**out).check()

@@ -67,7 +67,8 @@ def test_only_training_hides(monkeypatch):
     cfg = config.load("tiny", ["model.stage2.train_current_dropout=1.0"])
     model = M3Detector(cfg)
     seen = []
-    monkeypatch.setattr(model.stage2, "forward", lambda current, traj, crops, radar: seen.append((current, crops)))
+    monkeypatch.setattr(model.stage2, "forward",
+                        lambda current, traj, crops, radar, **kw: seen.append((current, crops)))
     grid = model.stage2.fusion.grid
     C, n, M = model.stage1.spec.global_channels, cfg.model.stage2.num_frames, cfg.tracking.max_candidates
     x, y = grid.x0 + 5.5 * grid.dx, grid.y0 + 5.5 * grid.dy  # the centre of cell (5, 5)

@@ -310,3 +310,27 @@ def test_control_c_streams_stage2_on_the_shuffled_history(world, monkeypatch):
         assert torch.equal(dets.scores, want.scores) and torch.equal(dets.boxes, want.boxes)
         compared += traj.num_trajectories
     assert compared > 0 and shuffled > 0  # some frame's history really moved
+
+
+def test_step_scores_reach_mstr_while_streaming(world, monkeypatch):
+    """``model.stage2.step_score``: every streaming step hands each trajectory's per-step track scores (the bank's
+    records: the tracker's scores, 0 at invalid steps) to both MSTRs' time encodings."""
+    from m3det.engine.stream import M3Detector
+    from stage2_setup import stage2_cfg
+
+    cfg = stage2_cfg("model.stage2.step_score=true")
+    torch.manual_seed(0)
+    model = M3Detector(cfg).eval()
+    ds = open_dataset(world.data, cfg, load_images=True)
+    seen = []
+    for mstr in (model.stage2.mstr_local, model.stage2.mstr_global):
+        real = mstr.time.forward
+        monkeypatch.setattr(mstr.time, "forward", lambda t, s=None, real=real: seen.append(s) or real(t, s))
+    model.reset()
+    for fid in ds.clips()[0].frame_ids[:4]:
+        model.step(ds.read(fid))
+        traj = assemble_trajectories(model.bank, cfg.tracking, cfg.model.stage2.num_frames)
+        got = seen[-1]
+        assert got is not None and got.shape == traj.ref_valid.shape
+        assert torch.equal(got, torch.where(traj.ref_valid, traj.step_score, 0.0))
+    assert len(seen) == 8 and any(bool((s > 0).any()) for s in seen)

@@ -238,7 +238,8 @@ def test_missing_onnx_is_one_line(tmp_path, capsys, monkeypatch):
     assert "needs the onnx and onnxruntime packages" in err and "pip install 'm3det[export]'" in err
 
 
-@pytest.mark.parametrize("switch", ["model.stage2.fusion_scope=tracks", "model.stage2.fusion_current=false"])
+@pytest.mark.parametrize("switch", ["model.stage2.fusion_scope=tracks", "model.stage2.fusion_current=false",
+                                    "model.stage2.step_score=true"])
 def test_stage2_fusion_options_export(tmp_path, switch):
     """The fusion only near the tracks (the synthetic preset's scope) and the fusion without F_G,t in its
     concatenation export as the model computes them (trained-looking weights: the residual block is not zero)."""

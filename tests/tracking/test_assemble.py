@@ -4,6 +4,7 @@ include_missed / max_age rules; R = 0; GT ids never reach it; records round-trip
 from __future__ import annotations
 
 import io
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -88,6 +89,10 @@ def test_three_frame_scenario_every_field_by_hand():
     ]
     np.testing.assert_allclose(out.time_offset.numpy(), [[-0.25, -0.15, 0.0]] * 3, atol=1e-6)
     np.testing.assert_allclose(out.track_score.numpy(), [0.009, 0.7, 0.6], rtol=1e-6)
+    # each step's record score (A coasts now: its decayed score), 0 where the step is invalid
+    np.testing.assert_allclose(out.step_score.numpy(), [[0.9, 0.9, 0.009], [0.0, 0.8, 0.7], [0.0, 0.0, 0.6]],
+                               rtol=1e-6)
+    assert out.step_score.dtype == torch.float32
     assert out.current_index.tolist() == [[5, 10], [21, 1], [0, 0]]
     np.testing.assert_allclose(out.current_box[:, 0].numpy(), [11.0, 30.2, 1.0], rtol=1e-6)
     assert out.current_box.dtype == torch.float32 and out.time_offset.dtype == torch.float32
@@ -181,6 +186,9 @@ def test_cat_trajectories_keeps_each_samples_batch_index():
     assert out.batch_index.tolist() == [0, 0, 0, 1, 1]
     assert out.track_id.tolist() == [A, B, C, A, B]
     assert out.history_slot[3:].tolist() == [[0, 0, 1]] * 2  # second sample: 2 frames, step 0 before them
+    assert torch.equal(out.step_score, torch.cat([parts[0].step_score, parts[1].step_score]))
+    # an optional field is kept only when every part has it
+    assert cat_trajectories([parts[0], replace(parts[1], step_score=None)]).step_score is None
     with pytest.raises(ValueError, match="different"):
         cat_trajectories([parts[0], assemble(n=2)])
 

@@ -7,8 +7,10 @@ Per trajectory, over its n steps (one attention sequence per trajectory, so obje
 
 (computed as mean(X) + W_o mean(heads) + b_o: :func:`_mean_attention`).
 
-The time encoding is a small MLP of the step's time offset in seconds (Linear 1 -> C, ReLU, Linear C -> C).
-Invalid steps are neither attended to nor averaged; a trajectory without any valid step gives zeros. With
+The time encoding is a small MLP of the step's time offset in seconds (Linear 1 -> C, ReLU, Linear C -> C). With
+``model.stage2.step_score`` it also reads the track's score in the step's frame (``TrajectoryBatch.step_score``:
+the matched detection's score, near 0 where the track coasted), Linear 2 -> C: whether, and how surely, stage 1
+saw the object in each frame, which the crops carry only implicitly. Invalid steps are neither attended to nor averaged; a trajectory without any valid step gives zeros. With
 ``use_mstr: false`` the module is the plain mean of the valid steps (no time encoding, no attention).
 """
 
@@ -31,14 +33,20 @@ def masked_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 class TimeEncoding(nn.Module):
-    """``[R, n]`` seconds -> ``[R, n, C]``."""
+    """``[R, n]`` seconds (and, with ``step_score``, ``[R, n]`` step scores) -> ``[R, n, C]``."""
 
-    def __init__(self, channels: int):
+    def __init__(self, channels: int, step_score: bool = False):
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(1, channels), nn.ReLU(inplace=True), nn.Linear(channels, channels))
+        self.step_score = step_score
+        self.mlp = nn.Sequential(nn.Linear(2 if step_score else 1, channels), nn.ReLU(inplace=True),
+                                 nn.Linear(channels, channels))
 
-    def forward(self, time_offset: torch.Tensor) -> torch.Tensor:
-        return self.mlp(time_offset[..., None])
+    def forward(self, time_offset: torch.Tensor, step_score: torch.Tensor | None = None) -> torch.Tensor:
+        if not self.step_score:
+            return self.mlp(time_offset[..., None])
+        if step_score is None:
+            raise ValueError("MSTR with model.stage2.step_score needs TrajectoryBatch.step_score")
+        return self.mlp(torch.stack([time_offset, step_score.to(time_offset.dtype)], -1))
 
 
 class MSTR(nn.Module):
@@ -48,29 +56,33 @@ class MSTR(nn.Module):
         channels: C (C_g).
         heads: attention heads (divide C).
         attention: the paper's MSTR (True) or the plain masked mean (False).
+        step_score: the time encoding also reads each step's track score (``model.stage2.step_score``).
     """
 
-    def __init__(self, channels: int, heads: int, attention: bool = True):
+    def __init__(self, channels: int, heads: int, attention: bool = True, step_score: bool = False):
         super().__init__()
         if attention and channels % heads:
             raise ConfigError(f"model.stage2.mstr_heads: {heads} does not divide C_g = {channels}")
-        self.time = TimeEncoding(channels) if attention else None
+        self.time = TimeEncoding(channels, step_score) if attention else None
         self.attention = nn.MultiheadAttention(channels, heads, batch_first=True) if attention else None
 
-    def forward(self, features: torch.Tensor, time_offset: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """``features [R, n, C]``, ``time_offset [R, n]`` seconds, ``valid [R, n]`` bool -> ``[R, C]``."""
-        return mstr_group([self], [features], time_offset, valid)[0]
+    def forward(self, features: torch.Tensor, time_offset: torch.Tensor, valid: torch.Tensor,
+                step_score: torch.Tensor | None = None) -> torch.Tensor:
+        """``features [R, n, C]``, ``time_offset [R, n]`` seconds, ``valid [R, n]`` bool (``step_score [R, n]``)
+        -> ``[R, C]``."""
+        return mstr_group([self], [features], time_offset, valid, step_score)[0]
 
 
 def mstr_group(modules: Sequence[MSTR], features: Sequence[torch.Tensor], time_offset: torch.Tensor,
-               valid: torch.Tensor) -> list[torch.Tensor]:
+               valid: torch.Tensor, step_score: torch.Tensor | None = None) -> list[torch.Tensor]:
     """``[m(x, time_offset, valid) for m, x in zip(modules, features)]`` for MSTRs of one trajectory batch (stage
     2's local and global branches): those with attention run as one group, each operation batched over the G
     modules' stacked weights (``[G, R, n, C]``; one operation where there were G, the same formula: the results
     differ from separate calls by float rounding).
 
     Args:
-        features: G tensors ``[R, n, C]``; ``time_offset [R, n]`` seconds; ``valid [R, n]`` bool.
+        features: G tensors ``[R, n, C]``; ``time_offset [R, n]`` seconds; ``valid [R, n]`` bool; ``step_score``
+            ``[R, n]`` (read by time encodings made with ``step_score``).
     """
     out: list[torch.Tensor | None] = [None] * len(modules)
     group = [i for i, m in enumerate(modules) if m.attention is not None]
@@ -80,7 +92,7 @@ def mstr_group(modules: Sequence[MSTR], features: Sequence[torch.Tensor], time_o
     shapes = {(modules[i].attention.num_heads, features[i].shape[-1]) for i in group}
     for part in ([group] if len(shapes) == 1 else [[i] for i in group]):  # one group needs one shape
         x = torch.stack([features[i] for i in part])  # [G, R, n, C]
-        for i, y in zip(part, _attend([modules[i] for i in part], x, time_offset, valid)):
+        for i, y in zip(part, _attend([modules[i] for i in part], x, time_offset, valid, step_score)):
             out[i] = y
     return out  # type: ignore[return-value]
 
@@ -89,15 +101,17 @@ def _stacked(tensors: Sequence[torch.Tensor], transpose: bool = False) -> torch.
     return torch.stack([t.T if transpose else t for t in tensors])
 
 
-def _attend(modules: Sequence[MSTR], x: torch.Tensor, time_offset: torch.Tensor, valid: torch.Tensor
-            ) -> list[torch.Tensor]:
+def _attend(modules: Sequence[MSTR], x: torch.Tensor, time_offset: torch.Tensor, valid: torch.Tensor,
+            step_score: torch.Tensor | None) -> list[torch.Tensor]:
     """The attention MSTRs over ``x [G, R, n, C]`` (module g reads ``x[g]``) -> G tensors ``[R, C]``."""
     G, R, n, C = x.shape
     if R == 0:
         return [x.new_zeros(0, C) for _ in range(G)]
     x = torch.where(valid[..., None], x, x.new_zeros(()))  # padded steps may hold anything
     t = torch.where(valid, time_offset, time_offset.new_zeros(()))
-    enc = torch.stack([m.time(t) for m in modules])  # [G, R, n, C] each module's own time encoding
+    if step_score is not None:
+        step_score = torch.where(valid, step_score, step_score.new_zeros(()))
+    enc = torch.stack([m.time(t, step_score) for m in modules])  # [G, R, n, C] each module's own time encoding
     x = x + enc.to(x.dtype)
     mean = masked_mean(x.reshape(G * R, n, C), valid.repeat(G, 1))  # [G * R, C]
     return list((mean + _mean_attention(modules, x, valid)).view(G, R, C).unbind(0))

@@ -51,11 +51,11 @@ class SecondStage(nn.Module):
             self.goa = GOA(c, c_g, grid.shape, s2.position_embedding, s2.radar_guidance)
             if s2.radar_guidance:
                 self.radar_encoder = RadarAwareEncoder(s2.radar_encoder, cfg.data.used_features, grid, c_g)
-            self.mstr_global = MSTR(c_g, s2.mstr_heads, s2.use_mstr)
+            self.mstr_global = MSTR(c_g, s2.mstr_heads, s2.use_mstr, s2.step_score)
         if s2.use_lga:
             self.lga = LGA(c, c_l, c_g, s2.crop_expansion, s2.deformable_attention, s2.attention_heads,
                            s2.sampling_points)
-            self.mstr_local = MSTR(c_g, s2.mstr_heads, s2.use_mstr)
+            self.mstr_local = MSTR(c_g, s2.mstr_heads, s2.use_mstr, s2.step_score)
         branches = int(s2.use_lga) + int(s2.use_goa)
         self.fusion = TemporalFusion(c, [c_g] * branches, grid, s2.footprint_reprojection, s2.fusion_identity_init,
                                      s2.fusion_scope, s2.fusion_current)
@@ -110,7 +110,8 @@ class SecondStage(nn.Module):
     def aggregate(self, steps: torch.Tensor, traj: TrajectoryBatch) -> list[torch.Tensor]:
         """MSTR over the steps of :meth:`step_features`' ``[R, n, K * C_g]``: ``[F_S^L, F_S^G]``, each ``[R, C_g]``."""
         mstr = [m for m in (self.mstr_local, self.mstr_global) if m is not None]
-        return mstr_group(mstr, steps.split(self.channels, dim=-1), traj.time_offset, traj.ref_valid)
+        return mstr_group(mstr, steps.split(self.channels, dim=-1), traj.time_offset, traj.ref_valid,
+                          traj.step_score if self.cfg.step_score else None)
 
     def temporal_features(self, traj: TrajectoryBatch, crops: TrajectoryCrops, radar: HistoryRadar | None = None,
                           pillar_map: torch.Tensor | None = None) -> list[torch.Tensor]:

@@ -118,3 +118,36 @@ def test_a_group_of_modules_is_each_module_on_its_own():
                         else manual_mstr(mods[i], xs[i][r], t[r], valid[r]))
                 torch.testing.assert_close(y[r], want)
     assert mstr_group(mods[:2], [x[:0] for x in xs[:2]], t[:0], valid[:0])[0].shape == (0, 8)
+
+
+def test_step_scores_enter_through_the_time_encoding_at_valid_steps_only():
+    """``step_score``: the time encoding reads (time offset, score); scores of invalid steps change nothing, those of
+    valid steps do; without the switch the module has the paper's 1-input encoding and ignores scores."""
+    torch.manual_seed(3)
+    m = MSTR(8, 2, step_score=True).double()
+    assert m.time.mlp[0].in_features == 2
+    x = torch.randn(2, 4, 8, dtype=torch.float64)
+    t = torch.tensor([[-0.3, -0.2, -0.1, 0.0]] * 2, dtype=torch.float64)
+    valid = torch.tensor([[True, False, True, True], [True, True, True, True]])
+    score = torch.tensor([[0.9, 0.5, 0.01, 0.7], [0.2, 0.3, 0.4, 0.5]], dtype=torch.float64)
+    out = m(x, t, valid, score)
+    # by hand for trajectory 1: the encoding is the MLP of the (t, score) pairs, then the plain MSTR formula
+    mlp = m.time.mlp
+    p_t = torch.relu(torch.stack([t[1], score[1]], -1) @ mlp[0].weight.T + mlp[0].bias) @ mlp[2].weight.T + mlp[2].bias
+    zero_time = MSTR(8, 2).double()
+    zero_time.attention.load_state_dict(m.attention.state_dict())
+    for layer in zero_time.time.mlp:
+        if isinstance(layer, torch.nn.Linear):
+            torch.nn.init.zeros_(layer.weight)
+            torch.nn.init.zeros_(layer.bias)
+    torch.testing.assert_close(out[1], manual_mstr(zero_time, x[1] + p_t, t[1], valid[1]))
+    other = score.clone()
+    other[0, 1] = float("nan")  # an invalid step: any value
+    torch.testing.assert_close(m(x, t, valid, other), out)
+    other[0, 2] = 0.95  # a valid step coasted at 0.01 now seen at 0.95
+    assert not torch.allclose(m(x, t, valid, other)[0], out[0])
+    with pytest.raises(ValueError, match="step_score"):
+        m(x, t, valid)
+    plain = MSTR(8, 2).double()
+    assert plain.time.mlp[0].in_features == 1
+    torch.testing.assert_close(plain(x, t, valid, score), plain(x, t, valid))
