@@ -312,6 +312,8 @@ class Stage2Config(_Strict):
             raise ValueError("use_goa and use_lga are both false: stage 2 needs at least one feature branch")
         if self.stage1_outside_tracks and self.fusion_scope != "tracks":
             raise ValueError("stage1_outside_tracks needs fusion_scope: tracks (with map, every cell is fused)")
+        if self.step_score and not self.use_mstr:
+            raise ValueError("step_score needs use_mstr: true (the plain mean has no time encoding to read it)")
         if not (self.fusion_current or self.fusion_identity_init):
             raise ValueError("fusion_current false needs fusion_identity_init true: without the residual the fused "
                              "map would lose F_G,t")

@@ -49,6 +49,7 @@ from m3det.models.baseline import BaselineDetector, build_detector
 from m3det.models.lss import RadarDepthHint, match_size, project_points
 from m3det.models.m3.fusion import reproject
 from m3det.models.m3.goa import candidate_features, candidate_set
+from m3det.models.m3.mstr import require_step_score
 from m3det.models.m3.second_stage import SecondStage
 from m3det.models.radar import PillarEncoder, pillarize
 from m3det.structures import Batch, Calibration, HistoryRadar, SampleMeta, TrajectoryBatch, TrajectoryCrops
@@ -325,6 +326,9 @@ class Stage2Graph(_Graph):
 
     def __init__(self, model: SecondStage):
         super().__init__()
+        if model.cfg.stage1_outside_tracks:
+            raise ConfigError("model.stage2.stage1_outside_tracks: not exported (the graph runs stage 2's head over "
+                              "the whole fused map; stage 1's head would be a second input); export with it false")
         self.model = model
         self.output_names = ["cls_logits", "box_deltas", "dir_logits",
                              *(["temporal_local"] if model.lga is not None else []),
@@ -332,8 +336,9 @@ class Stage2Graph(_Graph):
         self.multi = model.goa is not None and model.cfg.multi_hypothesis
         self.radar = model.radar_encoder is not None
         self.step_score = model.cfg.step_score
-        self.input_names = ["current_global", "ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset",
-                            *(["step_score"] if self.step_score else []), "ref_global", *(["cand_global"] if self.multi else []),
+        self.input_names = ["current_global", "ref_index", "ref_valid", "cand_index", "cand_valid",
+                            "time_offset", *(["step_score"] if self.step_score else []), "ref_global",
+                            *(["cand_global"] if self.multi else []),
                             *(["ref_window"] if model.lga is not None else []),
                             *(["radar_points", "radar_point_pillar", "radar_pillar_coords", "radar_patch_pillar"]
                               if self.radar else []),
@@ -355,9 +360,7 @@ class Stage2Graph(_Graph):
                  "cand_index": traj.cand_index, "cand_valid": traj.cand_valid, "time_offset": traj.time_offset,
                  "ref_global": crops.ref_global}
         if self.step_score:
-            if traj.step_score is None:
-                raise ValueError("MSTR with model.stage2.step_score needs TrajectoryBatch.step_score")
-            feeds["step_score"] = traj.step_score
+            feeds["step_score"] = require_step_score(traj.step_score)
         if self.multi:
             if crops.cand_global is None:
                 raise ValueError("multi-hypothesis GOA needs TrajectoryCrops.cand_global")

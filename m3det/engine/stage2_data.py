@@ -40,7 +40,7 @@ from m3det.tracking.records import RecordHistory
 __all__ = ["CellTable", "crops_from_cache", "history_cycle", "shuffle_history", "hide_current_frame",
            "shuffle_generator", "Stage2Sample", "Stage2Batch", "Stage2Dataset", "collate_stage2"]
 
-_HISTORY_FIELDS = ("history_slot", "ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset", "step_score")
+_HISTORY_FIELDS = TrajectoryBatch._STEP_FIELDS
 """The per-step ``[R, n, ...]`` fields of a trajectory that control (c) hands from one track to another."""
 
 
@@ -150,22 +150,23 @@ def shuffle_history(traj: TrajectoryBatch, crops: TrajectoryCrops, generator: to
 
 def hide_current_frame(current: torch.Tensor, traj: TrajectoryBatch, crops: TrajectoryCrops, grid,
                        probability: float, generator: torch.Generator | None = None
-                       ) -> tuple[torch.Tensor, TrajectoryCrops, torch.Tensor]:
+                       ) -> tuple[torch.Tensor, TrajectoryBatch, TrajectoryCrops, torch.Tensor]:
     """``model.stage2.train_current_dropout`` (training only): each trajectory whose current step is valid is, with
     ``probability``, made to look like a frame in which stage 1 saw nothing of it: F_G,t ``[B, C, H, W]`` is zeroed
-    on the cells of its current box (the footprint the fusion writes) and its current step's crops read zeros.
+    on the cells of its current box (the footprint the fusion writes), its current step's crops read zeros and its
+    current step score (``TrajectoryBatch.step_score``, where present) is 0, as a coasting track's nearly is.
 
     On the frames stage 1 was trained on it misses objects far less often than on new ones (docs/BENCHMARKS.md),
     so without this stage 2 rarely sees a track whose history has to carry the current frame.
 
     Returns:
-        the new F_G,t (a copy), the new crops, and ``[R]`` bool: the hidden trajectories.
+        the new F_G,t (a copy), the new trajectories and crops, and ``[R]`` bool: the hidden trajectories.
     """
     R = traj.num_trajectories
     hidden = torch.rand(R, generator=generator, device=current.device if generator is None else "cpu")
     hidden = (hidden.to(current.device) < probability) & traj.ref_valid[:, -1]
     if not bool(hidden.any()):
-        return current, crops, hidden
+        return current, traj, crops, hidden
     idx = torch.nonzero(hidden).squeeze(1)
     track, row, col = footprint_cells(traj.current_box[idx], traj.current_index[idx], grid, True)
     current = current.clone()
@@ -180,7 +181,7 @@ def hide_current_frame(current: torch.Tensor, traj: TrajectoryBatch, crops: Traj
 
     crops = TrajectoryCrops(ref_global=blank(crops.ref_global), cand_global=blank(crops.cand_global),
                             ref_window=blank(crops.ref_window))
-    return current, crops, hidden
+    return current, replace(traj, step_score=blank(traj.step_score)), crops, hidden
 
 
 def shuffle_generator(*keys: int | str) -> torch.Generator:

@@ -193,17 +193,17 @@ class M3Detector(nn.Module):
         if current is None:
             with torch.no_grad():
                 current = self.stage1(without_targets(batch.frames), decode=False).global_bev
-        crops = batch.crops
+        traj, crops = batch.traj, batch.crops
         dropout = self.cfg.model.stage2.train_current_dropout
         if self.training and dropout > 0:
             from m3det.engine.stage2_data import hide_current_frame
 
-            current, crops, _ = hide_current_frame(current, batch.traj, crops, self.stage2.fusion.grid, dropout)
+            current, traj, crops, _ = hide_current_frame(current, traj, crops, self.stage2.fusion.grid, dropout)
         base = None
         if self.cfg.model.stage2.stage1_outside_tracks:  # stage 1's predictions wherever no track is fused
             with torch.no_grad():
                 base = self.stage1.head(current)
-        return self.stage2(current, batch.traj, crops, batch.radar, base=base)
+        return self.stage2(current, traj, crops, batch.radar, base=base)
 
     # ----------------------------------------------------------------------------------------- streaming
     def reset(self) -> None:

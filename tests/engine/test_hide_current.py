@@ -3,6 +3,8 @@ cells and its current crops, and nothing else; it acts in training only."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import torch
 
 from m3det.engine.stage2_data import hide_current_frame
@@ -33,7 +35,8 @@ def inputs():
 
 def test_probability_one_hides_exactly_the_current_footprints_and_crops():
     current, traj, crops = inputs()
-    out, new_crops, hidden = hide_current_frame(current, traj, crops, GRID, 1.0)
+    traj = replace(traj, step_score=torch.full(traj.ref_valid.shape, 0.5))
+    out, new_traj, new_crops, hidden = hide_current_frame(current, traj, crops, GRID, 1.0)
     assert hidden.tolist() == [True, True, False]
     zero = (out == 0).all(1)  # [B, H, W]
     assert torch.nonzero(zero).tolist() == [[0, 2, 2], [1, 6, 3], [1, 6, 4]]
@@ -41,18 +44,22 @@ def test_probability_one_hides_exactly_the_current_footprints_and_crops():
     for name in ("ref_global", "cand_global", "ref_window"):
         old, new = getattr(crops, name), getattr(new_crops, name)
         assert (new[:2, -1] == 0).all() and torch.equal(new[:2, :-1], old[:2, :-1]) and torch.equal(new[2], old[2])
+    # the hidden tracks' current step scores 0 (as a coasting track's nearly does); nothing else of them changes
+    assert new_traj.step_score.tolist() == [[0.5, 0.0], [0.5, 0.0], [0.5, 0.5]]
+    assert torch.equal(new_traj.ref_index, traj.ref_index) and torch.equal(new_traj.ref_valid, traj.ref_valid)
     assert (current > 0).all() and (crops.ref_global > 0).all()  # the inputs are not modified
+    assert (traj.step_score == 0.5).all()
 
 
 def test_probability_zero_changes_nothing():
     current, traj, crops = inputs()
-    out, new_crops, hidden = hide_current_frame(current, traj, crops, GRID, 0.0)
-    assert not hidden.any() and out is current and new_crops is crops
+    out, new_traj, new_crops, hidden = hide_current_frame(current, traj, crops, GRID, 0.0)
+    assert not hidden.any() and out is current and new_traj is traj and new_crops is crops
 
 
 def test_a_fraction_is_hidden_at_intermediate_probability():
     current, traj, crops = inputs()
-    counts = [int(hide_current_frame(current, traj, crops, GRID, 0.5, torch.Generator().manual_seed(s))[2].sum())
+    counts = [int(hide_current_frame(current, traj, crops, GRID, 0.5, torch.Generator().manual_seed(s))[3].sum())
               for s in range(200)]
     assert 0.8 < sum(counts) / 200 < 1.2  # two eligible trajectories at 0.5 each: 1 on average
 

@@ -96,19 +96,40 @@ def test_streaming_takes_stage1s_predictions_and_rescores_only_the_fused_cells(t
     assert not model.shares_head()
     ds = open_dataset(world.data, cfg, load_images=True)
     frames = [ds.read(f) for f in ds.clips()[0].frame_ids]
-    calls = []
+    stage1_preds, calls = [], []
+    handle = model.stage1.register_forward_hook(lambda mod, inputs, out: stage1_preds.append(out.predictions))
     real = model.stage2.head.at_cells
-    monkeypatch.setattr(model.stage2.head, "at_cells",
-                        lambda value, target, base, in_place=False: calls.append((len(target), in_place))
-                        or real(value, target, base, in_place))
+    A = model.stage2.head.anchors_per_location
+
+    def at_cells(value, target, base, in_place=False):
+        out = real(value, target, base, in_place)
+        # the base is this frame's stage-1 output itself, and every anchor outside the fused cells keeps it
+        assert base is stage1_preds[-1] and not in_place
+        outside = torch.ones(base.cls_logits.shape[1] // A, dtype=torch.bool)
+        outside[target] = False
+        for name in ("cls_logits", "box_deltas", "dir_logits"):
+            got, want = (getattr(p, name).view(-1, A, getattr(p, name).shape[-1]) for p in (out, base))
+            assert torch.equal(got[outside], want[outside])
+            if len(target):
+                assert not torch.equal(got[~outside], want[~outside])  # the shifted stage-2 head there
+        calls.append(len(target))
+        return out
+
+    monkeypatch.setattr(model.stage2.head, "at_cells", at_cells)
     model.reset()
-    for f in frames:
-        model.step(f)
-    # every step wrote the stage-2 head's cells into a copy of stage 1's predictions, never over F_G,t's own pass
-    assert len(calls) == len(frames) and not any(in_place for _, in_place in calls)
-    assert any(q > 0 for q, _ in calls)
+    try:
+        for f in frames:
+            model.step(f)
+    finally:
+        handle.remove()
+    assert len(calls) == len(frames) and any(q > 0 for q in calls)
 
 
-def test_the_switch_needs_the_tracks_scope():
+def test_the_switch_needs_the_tracks_scope_and_is_not_exported(tmp_path):
     with pytest.raises(ConfigError, match="stage1_outside_tracks"):
         config.load("synthetic", ["model.stage2.stage1_outside_tracks=true", "model.stage2.fusion_scope=map"])
+    from m3det.engine.export import Stage2Graph
+
+    cfg = config.load("tiny", SWITCHES)
+    with pytest.raises(ConfigError, match="stage1_outside_tracks: not exported"):
+        Stage2Graph(M3Detector(cfg).stage2)

@@ -328,8 +328,10 @@ def test_step_scores_reach_mstr_while_streaming(world, monkeypatch):
         monkeypatch.setattr(mstr.time, "forward", lambda t, s=None, real=real: seen.append(s) or real(t, s))
     model.reset()
     for fid in ds.clips()[0].frame_ids[:4]:
+        before = len(seen)
         model.step(ds.read(fid))
         traj = assemble_trajectories(model.bank, cfg.tracking, cfg.model.stage2.num_frames)
+        assert traj.num_trajectories > 0 and len(seen) == before + 2  # both encodings ran on this frame's tracks
         got = seen[-1]
         assert got is not None and got.shape == traj.ref_valid.shape
         assert torch.equal(got, torch.where(traj.ref_valid, traj.step_score, 0.0))

@@ -241,8 +241,9 @@ def test_missing_onnx_is_one_line(tmp_path, capsys, monkeypatch):
 @pytest.mark.parametrize("switch", ["model.stage2.fusion_scope=tracks", "model.stage2.fusion_current=false",
                                     "model.stage2.step_score=true"])
 def test_stage2_fusion_options_export(tmp_path, switch):
-    """The fusion only near the tracks (the synthetic preset's scope) and the fusion without F_G,t in its
-    concatenation export as the model computes them (trained-looking weights: the residual block is not zero)."""
+    """The fusion only near the tracks (the synthetic preset's scope), the fusion without F_G,t in its concatenation
+    and MSTR reading the step scores export as the model computes them (trained-looking weights: the residual block
+    is not zero)."""
     from m3det.engine.export import export_stage
 
     cfg = config.load("tiny", ["model.stage2.mstr_heads=2", switch])

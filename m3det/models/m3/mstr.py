@@ -7,10 +7,11 @@ Per trajectory, over its n steps (one attention sequence per trajectory, so obje
 
 (computed as mean(X) + W_o mean(heads) + b_o: :func:`_mean_attention`).
 
-The time encoding is a small MLP of the step's time offset in seconds (Linear 1 -> C, ReLU, Linear C -> C). With
-``model.stage2.step_score`` it also reads the track's score in the step's frame (``TrajectoryBatch.step_score``:
-the matched detection's score, near 0 where the track coasted), Linear 2 -> C: whether, and how surely, stage 1
-saw the object in each frame, which the crops carry only implicitly. Invalid steps are neither attended to nor averaged; a trajectory without any valid step gives zeros. With
+The time encoding is a small MLP of the step's time offset in seconds (Linear 1 -> C, ReLU, Linear C -> C).
+With ``model.stage2.step_score`` it also reads the track's score in the step's frame
+(``TrajectoryBatch.step_score``: the matched detection's score, near 0 where the track coasted), Linear 2 -> C:
+whether, and how surely, stage 1 saw the object in each frame, which the crops carry only implicitly. Invalid
+steps are neither attended to nor averaged; a trajectory without any valid step gives zeros. With
 ``use_mstr: false`` the module is the plain mean of the valid steps (no time encoding, no attention).
 """
 
@@ -23,7 +24,14 @@ from torch import nn
 
 from m3det.errors import ConfigError
 
-__all__ = ["TimeEncoding", "MSTR", "masked_mean", "mstr_group"]
+__all__ = ["TimeEncoding", "MSTR", "masked_mean", "mstr_group", "require_step_score"]
+
+
+def require_step_score(step_score: torch.Tensor | None) -> torch.Tensor:
+    """``step_score`` itself; ValueError when a configuration that reads it (``model.stage2.step_score``) lacks it."""
+    if step_score is None:
+        raise ValueError("MSTR with model.stage2.step_score needs TrajectoryBatch.step_score")
+    return step_score
 
 
 def masked_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -44,9 +52,7 @@ class TimeEncoding(nn.Module):
     def forward(self, time_offset: torch.Tensor, step_score: torch.Tensor | None = None) -> torch.Tensor:
         if not self.step_score:
             return self.mlp(time_offset[..., None])
-        if step_score is None:
-            raise ValueError("MSTR with model.stage2.step_score needs TrajectoryBatch.step_score")
-        return self.mlp(torch.stack([time_offset, step_score.to(time_offset.dtype)], -1))
+        return self.mlp(torch.stack([time_offset, require_step_score(step_score).to(time_offset.dtype)], -1))
 
 
 class MSTR(nn.Module):

@@ -148,6 +148,10 @@ def test_step_scores_enter_through_the_time_encoding_at_valid_steps_only():
     assert not torch.allclose(m(x, t, valid, other)[0], out[0])
     with pytest.raises(ValueError, match="step_score"):
         m(x, t, valid)
+    from m3det.config import load
+
+    with pytest.raises(ConfigError, match="step_score needs use_mstr"):
+        load("synthetic", ["model.stage2.step_score=true", "model.stage2.use_mstr=false"])
     plain = MSTR(8, 2).double()
     assert plain.time.mlp[0].in_features == 1
     torch.testing.assert_close(plain(x, t, valid, score), plain(x, t, valid))
