@@ -344,8 +344,7 @@ class Stage2Graph(_Graph):
                               if self.radar else []),
                             "fusion_cell", "fusion_track"]
         per_traj = ("ref_index", "ref_valid", "cand_index", "cand_valid", "time_offset", "step_score", "ref_global",
-                    "cand_global",
-                    "ref_window", "radar_patch_pillar", "temporal_local", "temporal_global")
+                    "cand_global", "ref_window", "radar_patch_pillar", "temporal_local", "temporal_global")
         per_sample = ("current_global", "cls_logits", "box_deltas", "dir_logits")
         self.dynamic = {**{n: {0: "B"} for n in per_sample}, **{n: {0: "R"} for n in per_traj},
                         "radar_points": {0: "P"}, "radar_point_pillar": {0: "P"}, "radar_pillar_coords": {0: "K"},
