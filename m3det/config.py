@@ -531,6 +531,16 @@ class CacheConfig(_Strict):
     """Stage-2 training data only, like ``camera_dropout``: each radar point of each cached frame is dropped with
     this probability (a generator seeded by ``camera_dropout_seed``, the clip and the frame id) before stage 1,
     the tracker and the cached points (the radar-aware encoder's input) see the frame."""
+    object_radar_dropout: float = Field(0.0, ge=0, lt=1)
+    """Stage-2 training data only, like ``camera_dropout``: this fraction of the labelled objects' frames lose
+    every radar point inside the object's box (grown by ``object_radar_dropout_margin``) before stage 1, the
+    tracker and the cached points see the frame. An object is hidden in runs of ``object_radar_dropout_frames``
+    consecutive frames (each run chosen by a hash of ``camera_dropout_seed``, the clip, the object's track id and
+    the run's index, the runs' phase offset per object), as real radars lose an object for a while: stage 1 then
+    misses it or sees it through the camera alone, while its track and history still hold it. Objects without a
+    track id (labels that carry none) are hidden together, per run of frames."""
+    object_radar_dropout_frames: int = Field(4, ge=1)
+    object_radar_dropout_margin: float = Field(0.3, ge=0)
 
 
 # ------------------------------------------------------------------------------------------- config

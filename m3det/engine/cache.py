@@ -53,6 +53,7 @@ from m3det.engine.checkpoint import read_checkpoint, save_checkpoint
 from m3det.engine.frames import SkipLog
 from m3det.engine.stream import ClipTracker, black_image_if_missing, stream_order, without_targets
 from m3det.errors import ConfigError, DataError
+from m3det.geometry.boxes import points_in_boxes_mask
 from m3det.io import atomic_open, atomic_write_json
 from m3det.models.m3.crop import gather_cells, gather_patches, window_origin
 from m3det.structures import Detections, Frame
@@ -234,15 +235,45 @@ def cache_pipeline_config(cfg: Config) -> Config:
     return cfg.model_copy(update={"data": data})
 
 
+def _hash_unit(*keys) -> float:
+    """A hash of ``keys`` mapped to [0, 1): the same draw on every rebuild and machine."""
+    return zlib.crc32("/".join(str(k) for k in keys).encode()) / 2 ** 32
+
+
+def hidden_objects(frame: Frame, cache_cfg: CacheConfig) -> np.ndarray:
+    """``[N]`` bool: the labelled objects of ``frame`` whose radar returns ``cache.object_radar_dropout`` removes.
+
+    Object ``o`` (track id ``k``) is hidden in run ``(index + phase_k) // L`` of its clip (``L`` =
+    ``object_radar_dropout_frames``, ``phase_k`` a hash of the track id in [0, L)) when a hash of (seed, clip, k,
+    run) is below the fraction, so it vanishes for L consecutive frames at a time. Objects without a track id
+    (-1) share the key -1."""
+    p, labels = cache_cfg.object_radar_dropout, frame.labels
+    if p <= 0 or labels is None or len(labels) == 0:
+        return np.zeros(0 if labels is None else len(labels), dtype=bool)
+    L, seed = cache_cfg.object_radar_dropout_frames, cache_cfg.camera_dropout_seed
+    ids = labels.track_ids
+    out = np.zeros(len(ids), dtype=bool)
+    for i, k in enumerate(ids.tolist()):
+        phase = int(_hash_unit("phase", seed, frame.clip, k) * L) if k >= 0 else 0
+        out[i] = _hash_unit(seed, frame.clip, k, (frame.index + phase) // L) < p
+    return out
+
+
 def drop_points(frame: Frame, cache_cfg: CacheConfig) -> Frame:
     """``frame`` without the radar points ``cache.point_dropout`` drops (each with that probability; the draw is
-    seeded by ``cache.camera_dropout_seed``, the clip and the frame id, so a rebuild drops the same points)."""
+    seeded by ``cache.camera_dropout_seed``, the clip and the frame id, so a rebuild drops the same points) and
+    without those inside the boxes of the objects ``cache.object_radar_dropout`` hides (:func:`hidden_objects`)."""
+    keep = np.ones(len(frame.points), dtype=bool)
     p = cache_cfg.point_dropout
-    if p <= 0:
-        return frame
-    seed = zlib.crc32(f"{cache_cfg.camera_dropout_seed}/{frame.clip}/{frame.frame_id}".encode())
-    keep = np.random.default_rng(seed).random(len(frame.points)) >= p
-    return frame.replace(points=frame.points[keep])
+    if p > 0:
+        seed = zlib.crc32(f"{cache_cfg.camera_dropout_seed}/{frame.clip}/{frame.frame_id}".encode())
+        keep &= np.random.default_rng(seed).random(len(frame.points)) >= p
+    hidden = hidden_objects(frame, cache_cfg)
+    if hidden.any():
+        inside = points_in_boxes_mask(frame.points[:, :3], frame.labels.boxes[hidden],
+                                      cache_cfg.object_radar_dropout_margin)
+        keep &= ~inside.any(axis=0)
+    return frame if keep.all() else frame.replace(points=frame.points[keep])
 
 
 def cache_pipeline(cfg: Config) -> Pipeline:

@@ -26,6 +26,7 @@ __all__ = [
     "project_to_image",
     "image_boxes_from_camera",
     "alpha_from_camera",
+    "points_in_boxes_mask",
 ]
 
 Array = np.ndarray | torch.Tensor
@@ -166,3 +167,16 @@ def alpha_from_camera(loc: np.ndarray, rotation_y: np.ndarray) -> np.ndarray:
     """KITTI observation angle ``alpha = wrap(rotation_y - atan2(x, z))``."""
     loc = np.asarray(loc, dtype=np.float64).reshape(-1, 3)
     return np.reshape(wrap_angle(np.asarray(rotation_y).reshape(-1) - np.arctan2(loc[:, 0], loc[:, 2])), (-1,))
+
+
+def points_in_boxes_mask(xyz: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """``[M, N]`` bool: point ``n`` of ``[N, >=3]`` lies inside ``[M, 7]`` box ``m`` grown by ``margin`` metres on
+    every side (faces included)."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    d = xyz[None, :, :3] - boxes[:, None, :3]                      # [M, N, 3]
+    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
+    lx = d[..., 0] * c + d[..., 1] * s
+    ly = -d[..., 0] * s + d[..., 1] * c
+    return ((np.abs(lx) <= boxes[:, 3:4] / 2 + margin) & (np.abs(ly) <= boxes[:, 4:5] / 2 + margin)
+            & (np.abs(d[..., 2]) <= boxes[:, 5:6] / 2 + margin))

@@ -269,6 +269,46 @@ def test_cache_point_dropout_caches_each_frame_with_a_seeded_share_of_its_points
     assert drop_points(first, stage2_cfg().cache) is first  # p = 0: the frame itself
 
 
+def test_cache_object_radar_dropout_hides_whole_objects_for_runs_of_frames(caches):
+    """``cache.object_radar_dropout``: about that share of the labelled object-frames are hidden; an object's status
+    changes only between runs of L frames (every change of one track at the same frame index mod L); the cached
+    frame loses exactly the points inside the hidden boxes (grown by the margin) and keeps every other point."""
+    from m3det.data.synthetic.stats import points_in_boxes
+    from m3det.engine.cache import drop_points, hidden_objects, read_cache_frame
+
+    _, _, ds = caches[True]
+    L, margin = 3, 0.3
+    cfg = stage2_cfg("cache.object_radar_dropout=0.5", f"cache.object_radar_dropout_frames={L}",
+                     f"cache.object_radar_dropout_margin={margin}")
+    status: dict[tuple[str, int], list[tuple[int, bool]]] = {}
+    hidden_with_points = 0
+    for fid in ds.frame_ids("train"):
+        frame = ds.read(fid)
+        hidden = hidden_objects(frame, cfg.cache)
+        assert (frame.labels.track_ids >= 0).all()  # the synthetic labels carry track ids
+        for k, h in zip(frame.labels.track_ids.tolist(), hidden.tolist()):
+            status.setdefault((frame.clip, k), []).append((frame.index, h))
+        out = read_cache_frame(ds, fid, cfg)
+        assert np.array_equal(out.points, drop_points(frame, cfg.cache).points)  # what stage 1 and the cache see
+        boxes = frame.labels.boxes[hidden]
+        before = points_in_boxes(frame.points[:, :3], boxes, margin)
+        hidden_with_points += int((before > 0).sum())
+        assert (points_in_boxes(out.points[:, :3], boxes, margin) == 0).all()
+        inside_any = sum(bool(points_in_boxes(p[None, :3], boxes, margin).any()) for p in frame.points)
+        assert len(frame.points) - len(out.points) == inside_any
+    flags = [h for seq in status.values() for _, h in seq]
+    assert 0.25 < np.mean(flags) < 0.75 and hidden_with_points > 0
+    interior = 0
+    for seq in status.values():
+        starts = [j for (i, a), (j, b) in zip(seq, seq[1:]) if j == i + 1 and a != b]  # first frame of a new status
+        assert len({j % L for j in starts}) <= 1, seq
+        for a, b in zip(starts, starts[1:]):  # a run between two changes lasts a whole number of runs of L frames
+            assert (b - a) % L == 0, seq
+            interior += 1
+    assert interior > 0
+    assert not hidden_objects(ds.read(ds.frame_ids("train")[0]), stage2_cfg().cache).any()  # off by default
+
+
 def test_without_full_maps_training_recomputes_the_current_frame_as_the_cache_saw_it(world, tmp_path):
     """A cache without full maps: stage-2 training recomputes F_G,t from the frame, with the cache's camera and
     point dropouts (a black image where it was dropped, the cached points), not from the intact frame."""

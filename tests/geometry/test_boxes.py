@@ -94,3 +94,15 @@ def test_alpha_identity_on_the_fixture_labels(vod_root):
         np.testing.assert_allclose(wrap_angle(alpha_from_camera(lab.loc, lab.rotation_y) - lab.alpha), 0, atol=1e-3)
         n += len(lab)
     assert n == 62  # notes §1.5: all 62 example objects
+
+
+def test_points_in_boxes_mask_by_hand():
+    """A 4 x 2 x 2 m box at (10, 5, 1) turned by 90 degrees: its length runs along y, so a point 1.9 m off in y is
+    inside, 1.5 m off in x is not (half-width 1) unless the box grows by 0.6 m; faces count as inside."""
+    from m3det.geometry.boxes import points_in_boxes_mask
+
+    box = np.array([[10.0, 5.0, 1.0, 4.0, 2.0, 2.0, np.pi / 2]])
+    pts = np.array([[10.0, 6.9, 1.0], [11.5, 5.0, 1.0], [10.0, 5.0, 2.0], [10.0, 5.0, 2.5], [10.0, 3.05, 0.1]])
+    assert points_in_boxes_mask(pts, box).tolist() == [[True, False, True, False, True]]
+    assert points_in_boxes_mask(pts, box, margin=0.6).tolist() == [[True, True, True, True, True]]
+    assert points_in_boxes_mask(pts, np.zeros((0, 7))).shape == (0, 5)

@@ -21,6 +21,7 @@ from typing import Iterable, Sequence
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from m3det.geometry.boxes import points_in_boxes_mask
 from m3det.structures import Frame
 
 __all__ = [
@@ -43,13 +44,7 @@ def points_in_boxes(xyz: np.ndarray, boxes: np.ndarray, margin: float = BOX_MARG
     """``[M]`` number of the ``[N, 3]`` points inside each ``[M, 7]`` box grown by ``margin`` per side."""
     if len(boxes) == 0:
         return np.zeros(0, dtype=np.int64)
-    d = xyz[None, :, :3] - boxes[:, None, :3]                      # [M, N, 3]
-    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
-    lx = d[..., 0] * c + d[..., 1] * s
-    ly = -d[..., 0] * s + d[..., 1] * c
-    inside = ((np.abs(lx) <= boxes[:, 3:4] / 2 + margin) & (np.abs(ly) <= boxes[:, 4:5] / 2 + margin)
-              & (np.abs(d[..., 2]) <= boxes[:, 5:6] / 2 + margin))
-    return inside.sum(axis=1)
+    return points_in_boxes_mask(xyz, boxes, margin).sum(axis=1)
 
 
 def empty_runs(counts: np.ndarray) -> list[int]:
