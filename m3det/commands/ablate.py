@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--markdown", metavar="FILE", help="also write the table (markdown) to FILE")
     parser.add_argument("--device", default="auto", help="auto (GPU when visible), cpu, cuda, ...")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="train N rows' runs at a time, one process each (set training.num_threads so that N "
+                             "x threads fits the cores); default 1")
     add_config_arguments(parser)
 
 
@@ -41,9 +44,11 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--table {args.table}: no such table (available: {', '.join(tables)})")
     if args.seeds is not None and args.seeds < 1:
         raise ConfigError("--seeds must be at least 1")
+    if args.jobs < 1:
+        raise ConfigError("--jobs must be at least 1")
     report = run_ablation(args.table, tables[args.table], args.data, args.out, stage1=args.stage1,
                           config=args.config, overrides=args.overrides, seeds=args.seeds, device=args.device,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, jobs=args.jobs)
     text = format_table(report)
     print(text)
     if args.markdown:

@@ -198,6 +198,46 @@ def _train_or_resume(cfg: Config, data: Path, run_dir: Path, stage: str, device:
         train(cfg, data, run_dir, stage, device=device, progress=progress, cache=cache, init=init)
 
 
+@dataclass(frozen=True)
+class _Run:
+    """One trained run of a row: its config, folder, stage and seed, and the cache or checkpoint it starts from."""
+
+    cfg: Config
+    run_dir: Path
+    stage: str
+    seed: int
+    cache: Path | None = None
+    init: Path | None = None
+
+
+def _train_runs(runs: list[_Run], data: Path, device: str | None, progress: bool, jobs: int) -> None:
+    """Train (or resume) every unfinished run; ``jobs > 1``: that many at a time, each in a fresh process (spawned:
+    nothing of this process's torch state is shared), without progress bars (one line per finished run instead).
+    The first failure cancels the runs not started and is raised."""
+    from m3det.engine.run_dir import RunDir
+
+    todo = [r for r in runs if not RunDir(r.run_dir).summary.exists()]
+    if jobs <= 1 or len(todo) <= 1:
+        for r in todo:
+            _train_or_resume(r.cfg, data, r.run_dir, r.stage, device, progress, cache=r.cache, init=r.init)
+        return
+    import multiprocessing
+    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_train_or_resume, r.cfg, data, r.run_dir, r.stage, device, False, r.cache, r.init): r
+                   for r in todo}
+        pending, done_count = set(futures), 0
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+            for f in done:
+                if f.exception() is not None:
+                    pool.shutdown(cancel_futures=True)
+                    raise f.exception()
+                done_count += 1
+                print(f"ablate: trained {futures[f].run_dir} ({done_count}/{len(todo)})", file=sys.stderr)
+
+
 def _evaluate_stage1(cfg: Config, checkpoint: Path, ds, val_ids: list[str], device: str | None, out: Path,
                      progress: bool) -> dict:
     from m3det.engine.distributed import init_distributed, shutdown
@@ -226,13 +266,15 @@ def _evaluate_stage1(cfg: Config, checkpoint: Path, ds, val_ids: list[str], devi
 def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: str | Path,
                  stage1: str | Path | None = None, config: str | Path | None = None,
                  overrides: Sequence[str] = (), seeds: int | None = None, device: str | None = None,
-                 progress: bool = True) -> AblationReport:
+                 progress: bool = True, jobs: int = 1) -> AblationReport:
     """Run every row of ``table`` (module docstring) and return its figures; also writes ``OUT/<table>.json``.
 
     Args:
         stage1: the stage-1 checkpoint; None trains one from ``config`` (+ ``overrides``) into ``OUT/stage1``.
         overrides: ``--set`` values for every run (stage 1, caches, stage 2, control (a)), e.g. epochs, threads.
         seeds: seeds per trained row (``training.seed`` 0 .. seeds - 1); None: the table's ``seeds``.
+        jobs: trained rows run this many at a time, each in its own process (:func:`_train_runs`); stage 1 and
+            the caches come first, one at a time. A run's figures do not depend on it.
     Raises:
         ConfigError: neither ``stage1`` nor ``config``; a row's overrides do not validate.
     """
@@ -276,28 +318,33 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
             caches[K] = root
         return caches[K]
 
-    results = []
+    planned: dict[str, list[_Run]] = {}
     for v in table.variants:
         if v.kind == "stage1":
-            figs = _evaluate_stage1(cfg1, stage1, ds, val_ids, device, out, progress)
-            results.append(VariantResult(v, [cfg1.training.seed], [figs], [str(stage1)]))
             continue
-        res = VariantResult(v, [], [])
         for seed in range(n_seeds):
             run_dir = out / "runs" / v.name / f"seed{seed}"
             if v.kind == "stage2":
                 row = list(table.base) + list(v.set)
                 cache = cache_for(row)
                 cfg = Stage2Cache(cache).config_with(overrides + row + [f"training.seed={seed}"])
-                _train_or_resume(cfg, data, run_dir, "stage2", device, progress, cache=cache)
+                run = _Run(cfg, run_dir, "stage2", seed, cache=cache)
             else:  # control (a): stage 1 trained on for stage 2's epoch count
                 cfg = checkpoint_config(stage1, overrides + list(v.set) + [
                     f"training.seed={seed}", f"training.epochs={cfg1.training.stage2_epochs}"])
-                _train_or_resume(cfg, data, run_dir, "stage1", device, progress, init=stage1)
-            res.seeds.append(seed)
-            res.figures.append(_score_run(run_dir, cfg, ds, val_ids))
-            res.run_dirs.append(str(run_dir))
-        results.append(res)
+                run = _Run(cfg, run_dir, "stage1", seed, init=stage1)
+            planned.setdefault(v.name, []).append(run)
+    _train_runs([r for runs in planned.values() for r in runs], data, device, progress, jobs)
+
+    results = []
+    for v in table.variants:
+        if v.kind == "stage1":
+            figs = _evaluate_stage1(cfg1, stage1, ds, val_ids, device, out, progress)
+            results.append(VariantResult(v, [cfg1.training.seed], [figs], [str(stage1)]))
+            continue
+        runs = planned[v.name]
+        figures = [_score_run(r.run_dir, r.cfg, ds, val_ids) for r in runs]
+        results.append(VariantResult(v, [r.seed for r in runs], figures, [str(r.run_dir) for r in runs]))
     report = AblationReport(table_name, table, results, str(stage1), cfg1.evaluation.protocol)
     atomic_write_json(out / f"{table_name}.json", report.as_dict())
     return report

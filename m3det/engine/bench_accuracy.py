@@ -127,8 +127,10 @@ def tj4d_table(rows: dict[str, list[dict]], classes: list[str]) -> str:
     return "\n".join(lines)
 
 
-def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None, progress: bool = True) -> dict:
-    """Run the benchmark into ``out``; returns the figures (also ``out/accuracy.json``) with ``markdown``."""
+def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None, progress: bool = True,
+                 jobs: int = 1) -> dict:
+    """Run the benchmark into ``out``; returns the figures (also ``out/accuracy.json``) with ``markdown``.
+    ``jobs``: trained runs at a time (:func:`m3det.engine.ablate.run_ablation`)."""
     from m3det.config import load as load_config
     from m3det.data.registry import open_dataset
     from m3det.engine.ablate import format_table, load_tables, run_ablation
@@ -144,14 +146,14 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
     for det in acc.vod.detectors:
         sets = [*acc.vod.overrides, f"model.detector={det}"]
         report = run_ablation("controls", controls, data, out / f"vod_{det}", config=acc.vod.preset, overrides=sets,
-                              seeds=acc.seeds, device=device, progress=progress)
+                              seeds=acc.seeds, device=device, progress=progress, jobs=jobs)
         figures["vod"][det] = report.as_dict()
         md += [f"## VoD layout, stage 1 = {det}", "", format_table(report), ""]
     if acc.tj4d is not None:
         data = _data(out / "data_tj4d", acc.tj4d.synth)
         sets = list(acc.tj4d.overrides)
         report = run_ablation("table3", _stage2_table(acc.seeds), data, out / "tj4d", config=acc.tj4d.preset,
-                              overrides=sets, seeds=acc.seeds, device=device, progress=progress)
+                              overrides=sets, seeds=acc.seeds, device=device, progress=progress, jobs=jobs)
         cfg = load_config(acc.tj4d.preset, sets)
         ds = open_dataset(data, cfg, load_images=False)
         rows = {"Stage 1": [_rescore(out / "tj4d" / "stage1_val_detections", ds, cfg)],
@@ -175,13 +177,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override a benchmark-config value, e.g. --set seeds=5 (repeatable)")
     parser.add_argument("--device", default="auto", help="auto (GPU when visible), cpu, cuda, ...")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="trained runs at a time, one process each (the benchmark's runs use 1 thread: N = the "
+                             "cores); default 1")
 
 
 def run(args: argparse.Namespace) -> int:
     from m3det.io import atomic_write_json
 
+    if args.jobs < 1:
+        raise ConfigError("--jobs must be at least 1")
     acc = load_accuracy_config(args.config, args.overrides)
-    figs = run_accuracy(acc, args.out, device=args.device, progress=not args.no_progress)
+    figs = run_accuracy(acc, args.out, device=args.device, progress=not args.no_progress, jobs=args.jobs)
     print(figs["markdown"])
     if args.json:
         atomic_write_json(args.json, figs)

@@ -154,6 +154,12 @@ def test_a_tiny_ablation_trains_scores_and_prints_the_lga_table(tmp_path_factory
     again = run_ablation("lga", table, world.data, tmp_path / "abl", stage1=world.stage1, overrides=over,
                          progress=False)
     assert [r.figures for r in again.results] == [r.figures for r in report.results]
+    # two runs at a time, each in its own spawned process: the same figures as one at a time, in the same order
+    par = run_ablation("lga", table, world.data, tmp_path / "abl2", stage1=world.stage1, overrides=over,
+                       progress=False, jobs=2)
+    assert [r.figures for r in par.results] == [r.figures for r in report.results]
+    assert [Path(d).relative_to(tmp_path / "abl2") for r in par.results for d in r.run_dirs] == \
+        [Path(d).relative_to(tmp_path / "abl") for r in report.results for d in r.run_dirs]
 
     # control (c) in the data path: the same samples, each track's current step kept, some history moved
     from m3det.engine.cache import Stage2Cache
@@ -174,3 +180,16 @@ def test_a_tiny_ablation_trains_scores_and_prints_the_lga_table(tmp_path_factory
         assert torch.equal(a.traj.current_box, b.traj.current_box) and torch.equal(a.gt_boxes, b.gt_boxes)
         moved += int(not torch.equal(a.traj.ref_index[:, :-1], b.traj.ref_index[:, :-1]))
     assert moved > 0
+
+
+def test_parallel_runs_raise_the_first_failure(tmp_path_factory, tmp_path):
+    """A run that fails in its worker process fails the whole call with the worker's exception."""
+    from m3det.engine.ablate import _Run, _train_runs
+
+    world = make_world(tmp_path_factory.getbasetemp() / "stage2")
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    cfg = load_config("tiny", ["training.num_threads=1"])
+    runs = [_Run(cfg, blocker / f"run{i}", "stage1", i) for i in range(2)]  # no folder can be made under a file
+    with pytest.raises(OSError):
+        _train_runs(runs, world.data, "cpu", False, jobs=2)
