@@ -536,11 +536,14 @@ class CacheConfig(_Strict):
     every radar point inside the object's box (grown by ``object_radar_dropout_margin``) before stage 1, the
     tracker and the cached points see the frame. An object is hidden in runs of ``object_radar_dropout_frames``
     consecutive frames (each run chosen by a hash of ``camera_dropout_seed``, the clip, the object's track id and
-    the run's index, the runs' phase offset per object), as real radars lose an object for a while: stage 1 then
-    misses it or sees it through the camera alone, while its track and history still hold it. Objects without a
-    track id (labels that carry none) are hidden together, per run of frames."""
+    the run's index, independently per object and run, the runs' phase offset per object), as real radars lose an
+    object for a while: stage 1 then misses it or sees it through the camera alone, while its track and history
+    still hold it. Objects without a track id (labels that carry none) are hidden together, per run of frames."""
     object_radar_dropout_frames: int = Field(4, ge=1)
+    """Length of ``object_radar_dropout``'s runs, in frames (4: the history of the synthetic preset's 5-frame bank)."""
     object_radar_dropout_margin: float = Field(0.3, ge=0)
+    """Metres the boxes grow by on every side before their points are removed (radar returns scatter around the
+    surface; 0.3 as the realism statistics count an object's points)."""
 
 
 # ------------------------------------------------------------------------------------------- config

@@ -32,6 +32,14 @@ class DataError(M3DetError):
             where = f"{where}:{line}"
         super().__init__(f"{where}: {problem}")
 
+    def __reduce__(self):
+        # rebuilt from its own fields, so it crosses process boundaries (ablate --jobs workers)
+        return _data_error, (self.path, self.problem, self.line)
+
+
+def _data_error(path: str | None, problem: str, line: int | None) -> DataError:
+    return DataError(path, problem, line=line)
+
 
 class CheckpointError(M3DetError):
     """A checkpoint does not fit the model (missing, unexpected or mis-shaped keys) or cannot be read."""

@@ -29,8 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="auto (GPU when visible), cpu, cuda, ...")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--jobs", type=int, default=1, metavar="N",
-                        help="train N rows' runs at a time, one process each (set training.num_threads so that N "
-                             "x threads fits the cores); default 1")
+                        help="train N runs (a row's seeds count one each) at a time, one process each (set "
+                             "training.num_threads so that N x threads fits the cores); default 1")
     add_config_arguments(parser)
 
 

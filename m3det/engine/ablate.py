@@ -37,6 +37,8 @@ __all__ = ["ABLATIONS_FILE", "Variant", "AblationTable", "load_tables", "figures
 
 ABLATIONS_FILE = PRESETS_DIR / "ablations.yaml"
 """The default table definitions."""
+PARENT_POLL_S = 2.0
+"""How often an ``--jobs`` worker checks that the ablation that started it is still running (seconds)."""
 GAIN_STDS = 2.0
 """A gain counts when the mean difference exceeds this many standard deviations of the difference."""
 CHECK = "✓"
@@ -75,6 +77,10 @@ class AblationTable(_Strict):
         for v in self.variants:
             if len(v.marks) != len(self.columns):
                 raise ValueError(f"variant {v.name}: {len(v.marks)} marks for {len(self.columns)} columns")
+        for what, sets in [("base", self.base)] + [(f"variant {v.name}", v.set) for v in self.variants]:
+            if any(item.strip().startswith("cache.") for item in sets):
+                raise ValueError(f"{what} sets a cache.* key: every row shares the table's caches, which only the "
+                                 f"command's --set builds")
         if self.layout == "controls" and self.reference not in names:
             raise ValueError("layout controls needs `reference`: the name of one of its variants")
         return self
@@ -210,10 +216,28 @@ class _Run:
     init: Path | None = None
 
 
+def _exit_with_parent(parent: int) -> None:
+    """Worker initializer: end this worker when the process that started it is gone (killed by a signal, it
+    cannot stop its pool), so no orphan goes on writing into run folders that a restart resumes."""
+    import os
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def _train_runs(runs: list[_Run], data: Path, device: str | None, progress: bool, jobs: int) -> None:
     """Train (or resume) every unfinished run; ``jobs > 1``: that many at a time, each in a fresh process (spawned:
     nothing of this process's torch state is shared), without progress bars (one line per finished run instead).
-    The first failure cancels the runs not started and is raised."""
+    At the first failure the runs not started are cancelled; the ones in flight finish (each is a resumable run),
+    then the failure is raised."""
+    import os
+
     from m3det.engine.run_dir import RunDir
 
     todo = [r for r in runs if not RunDir(r.run_dir).summary.exists()]
@@ -224,7 +248,8 @@ def _train_runs(runs: list[_Run], data: Path, device: str | None, progress: bool
     import multiprocessing
     from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(_train_or_resume, r.cfg, data, r.run_dir, r.stage, device, False, r.cache, r.init): r
                    for r in todo}
         pending, done_count = set(futures), 0
@@ -273,8 +298,9 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
         stage1: the stage-1 checkpoint; None trains one from ``config`` (+ ``overrides``) into ``OUT/stage1``.
         overrides: ``--set`` values for every run (stage 1, caches, stage 2, control (a)), e.g. epochs, threads.
         seeds: seeds per trained row (``training.seed`` 0 .. seeds - 1); None: the table's ``seeds``.
-        jobs: trained rows run this many at a time, each in its own process (:func:`_train_runs`); stage 1 and
-            the caches come first, one at a time. A run's figures do not depend on it.
+        jobs: this many trained runs (a row's seeds count one each) at a time, each in its own process
+            (:func:`_train_runs`); stage 1, its scoring and the caches come first, one at a time. A run's figures
+            do not depend on it.
     Raises:
         ConfigError: neither ``stage1`` nor ``config``; a row's overrides do not validate.
     """
@@ -318,6 +344,8 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
             caches[K] = root
         return caches[K]
 
+    stage1_figures = {v.name: _evaluate_stage1(cfg1, stage1, ds, val_ids, device, out, progress)
+                      for v in table.variants if v.kind == "stage1"}  # first: a bad split fails before any training
     planned: dict[str, list[_Run]] = {}
     for v in table.variants:
         if v.kind == "stage1":
@@ -339,8 +367,7 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
     results = []
     for v in table.variants:
         if v.kind == "stage1":
-            figs = _evaluate_stage1(cfg1, stage1, ds, val_ids, device, out, progress)
-            results.append(VariantResult(v, [cfg1.training.seed], [figs], [str(stage1)]))
+            results.append(VariantResult(v, [cfg1.training.seed], [stage1_figures[v.name]], [str(stage1)]))
             continue
         runs = planned[v.name]
         figures = [_score_run(r.run_dir, r.cfg, ds, val_ids) for r in runs]

@@ -236,8 +236,10 @@ def cache_pipeline_config(cfg: Config) -> Config:
 
 
 def _hash_unit(*keys) -> float:
-    """A hash of ``keys`` mapped to [0, 1): the same draw on every rebuild and machine."""
-    return zlib.crc32("/".join(str(k) for k in keys).encode()) / 2 ** 32
+    """A draw in [0, 1) fixed by ``keys``: the same on every rebuild and machine. The CRC32 of the keys seeds a
+    generator rather than being the draw itself: CRC32 is affine over GF(2), so raw values of keys that differ in
+    the same places (two objects, two runs) would be correlated."""
+    return float(np.random.default_rng(zlib.crc32("/".join(str(k) for k in keys).encode())).random())
 
 
 def hidden_objects(frame: Frame, cache_cfg: CacheConfig) -> np.ndarray:

@@ -130,9 +130,14 @@ def test_a_bad_tables_file_is_one_config_error(tmp_path):
                    "[{name: a, kind: stage2, marks: [true, false]}]}\n")
     with pytest.raises(ConfigError, match="marks"):
         load_tables(bad)
+    # a row's cache.* setting would be silently lost (the caches are the table's): refused
+    bad.write_text("tables:\n  x: {title: t, layout: marks, columns: [A], variants: "
+                   "[{name: a, kind: stage2, marks: [true], set: [cache.point_dropout=0.2]}]}\n")
+    with pytest.raises(ConfigError, match="variant a sets a cache"):
+        load_tables(bad)
 
 
-def test_a_tiny_ablation_trains_scores_and_prints_the_lga_table(tmp_path_factory, tmp_path):
+def test_a_tiny_ablation_trains_scores_and_prints_the_lga_table(tmp_path_factory, tmp_path, capfd):
     world = make_world(tmp_path_factory.getbasetemp() / "stage2")
     table = load_tables()["lga"]  # needs two caches (K = 1 and the default K): the cache-per-window path
     over = ["training.stage2_epochs=1", "training.max_steps=1", "training.num_threads=1", "training.log_every=1",
@@ -157,6 +162,8 @@ def test_a_tiny_ablation_trains_scores_and_prints_the_lga_table(tmp_path_factory
     # two runs at a time, each in its own spawned process: the same figures as one at a time, in the same order
     par = run_ablation("lga", table, world.data, tmp_path / "abl2", stage1=world.stage1, overrides=over,
                        progress=False, jobs=2)
+    trained_lines = [ln for ln in capfd.readouterr().err.splitlines() if ln.startswith("ablate: trained")]
+    assert len(trained_lines) == 3 and "(3/3)" in trained_lines[-1]  # the worker path ran all three
     assert [r.figures for r in par.results] == [r.figures for r in report.results]
     assert [Path(d).relative_to(tmp_path / "abl2") for r in par.results for d in r.run_dirs] == \
         [Path(d).relative_to(tmp_path / "abl") for r in report.results for d in r.run_dirs]
@@ -183,8 +190,10 @@ def test_a_tiny_ablation_trains_scores_and_prints_the_lga_table(tmp_path_factory
 
 
 def test_parallel_runs_raise_the_first_failure(tmp_path_factory, tmp_path):
-    """A run that fails in its worker process fails the whole call with the worker's exception."""
+    """A run that fails in its worker process fails the call with the worker's own exception: an OSError, and a
+    DataError (it must survive the trip between processes to reach the CLI as one line)."""
     from m3det.engine.ablate import _Run, _train_runs
+    from m3det.errors import DataError
 
     world = make_world(tmp_path_factory.getbasetemp() / "stage2")
     blocker = tmp_path / "a_file"
@@ -193,3 +202,8 @@ def test_parallel_runs_raise_the_first_failure(tmp_path_factory, tmp_path):
     runs = [_Run(cfg, blocker / f"run{i}", "stage1", i) for i in range(2)]  # no folder can be made under a file
     with pytest.raises(OSError):
         _train_runs(runs, world.data, "cpu", False, jobs=2)
+    empty = tmp_path / "no_dataset"
+    empty.mkdir()
+    with pytest.raises(DataError) as err:
+        _train_runs([_Run(cfg, tmp_path / f"bad{i}", "stage1", i) for i in range(2)], empty, "cpu", False, jobs=2)
+    assert str(empty) in str(err.value) and err.value.path is not None

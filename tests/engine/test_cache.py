@@ -273,8 +273,12 @@ def test_cache_object_radar_dropout_hides_whole_objects_for_runs_of_frames(cache
     """``cache.object_radar_dropout``: about that share of the labelled object-frames are hidden; an object's status
     changes only between runs of L frames (every change of one track at the same frame index mod L); the cached
     frame loses exactly the points inside the hidden boxes (grown by the margin) and keeps every other point."""
+    from shapely.geometry import Point, Polygon
+
     from m3det.data.synthetic.stats import points_in_boxes
     from m3det.engine.cache import drop_points, hidden_objects, read_cache_frame
+    from m3det.geometry.boxes import bev_corners
+    from m3det.structures import Boxes3D
 
     _, _, ds = caches[True]
     L, margin = 3, 0.3
@@ -294,7 +298,11 @@ def test_cache_object_radar_dropout_hides_whole_objects_for_runs_of_frames(cache
         before = points_in_boxes(frame.points[:, :3], boxes, margin)
         hidden_with_points += int((before > 0).sum())
         assert (points_in_boxes(out.points[:, :3], boxes, margin) == 0).all()
-        inside_any = sum(bool(points_in_boxes(p[None, :3], boxes, margin).any()) for p in frame.points)
+        # the points removed, counted independently: shapely's polygon of each grown BEV box and the z slab
+        grown = boxes + np.array([0, 0, 0, 2 * margin, 2 * margin, 2 * margin, 0])
+        polys = [Polygon(c) for c in bev_corners(grown)]
+        inside_any = sum(any(pg.buffer(1e-9).covers(Point(x, y)) and abs(z - b[2]) <= b[5] / 2 + 1e-9
+                             for pg, b in zip(polys, grown)) for x, y, z in frame.points[:, :3])
         assert len(frame.points) - len(out.points) == inside_any
     flags = [h for seq in status.values() for _, h in seq]
     assert 0.25 < np.mean(flags) < 0.75 and hidden_with_points > 0
@@ -306,7 +314,19 @@ def test_cache_object_radar_dropout_hides_whole_objects_for_runs_of_frames(cache
             assert (b - a) % L == 0, seq
             interior += 1
     assert interior > 0
-    assert not hidden_objects(ds.read(ds.frame_ids("train")[0]), stage2_cfg().cache).any()  # off by default
+    first = ds.read(ds.frame_ids("train")[0])
+    assert not hidden_objects(first, stage2_cfg().cache).any()  # off by default
+    # objects' runs are drawn independently: 30 objects over 200 runs, mean |correlation| near 0 (a raw CRC32 of
+    # the keys gives about 0.7 at p = 0.5)
+    many = Boxes3D(np.zeros((30, 7)), np.array(["Car"] * 30, dtype=object), track_ids=np.arange(30))
+    flags = np.array([hidden_objects(first.replace(labels=many, index=r * L), cfg.cache) for r in range(200)], float)
+    corr = np.corrcoef(flags.T)[np.triu_indices(30, 1)]
+    assert np.abs(corr).mean() < 0.15 and 0.4 < flags.mean() < 0.6
+    # labels without track ids: all hidden together, frame by frame
+    anon = Boxes3D(np.zeros((5, 7)), np.array(["Car"] * 5, dtype=object))
+    together = np.array([hidden_objects(first.replace(labels=anon, index=i), cfg.cache) for i in range(60)])
+    assert (together.all(axis=1) | ~together.any(axis=1)).all() and 0 < together[:, 0].sum() < 60
+    assert len(drop_points(first.replace(points=first.points[:0]), cfg.cache).points) == 0  # no points: none kept
 
 
 def test_without_full_maps_training_recomputes_the_current_frame_as_the_cache_saw_it(world, tmp_path):
