@@ -3,6 +3,8 @@
 # the table shares (`base`), how many seeds each trained variant runs by default, and its variants (rows, in the
 # paper's order). A variant's kind:
 #   stage1           the stage-1 checkpoint itself (no training; `base` and `set` do not apply)
+#   stage1_tracked   stage 1's detections (the stage1 row's files) through the tracker with `set` and the coasting
+#                    tracks tracking.continuation outputs added: the tracker alone, no training (`base` does not apply)
 #   stage2           stage 2 trained from the stage-2 cache with `base` + `set`
 #   stage1_finetune  stage 1 trained on from its checkpoint for training.stage2_epochs epochs (control (a))
 # `marks`: one entry per mark column; true prints a check, a string prints itself.
@@ -83,6 +85,11 @@ tables:
     seeds: 3
     variants:
       - {name: stage1, kind: stage1, marks: [stage 1]}
+      # The tracker alone: stage 1's boxes and its coasting tracks' predictions, whatever the preset says.
+      - name: stage1_tracked
+        kind: stage1_tracked
+        marks: ["stage 1 + track continuation"]
+        set: [tracking.continuation.enabled=true]
       # Fine-tuned at lr 0.0002, a tenth of the presets' lr: restarting the one-cycle schedule at the full lr knocked the
       # synthetic stage 1 from 46.0 to 20.5 mAP at epoch 2 of 3 (docs/BENCHMARKS.md), a control that stage 2
       # beats for the wrong reason.

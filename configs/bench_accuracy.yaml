@@ -14,6 +14,7 @@ vod:
     - training.stage2_epochs=6         # stage 2 and control (a): the preset's 6 epochs
     - tracking.birth_score_threshold=0.1   # the rest restates the synthetic preset's own values, so that the
     - tracking.max_age=4                   # benchmark keeps its recipe if the preset changes
+    - tracking.continuation.enabled=true
     - model.stage2.fusion_scope=tracks
     - model.head.tracker_score_threshold=0.1
     - cache.camera_dropout=0.3
@@ -24,6 +25,7 @@ tj4d:
   overrides:                         # the synthetic preset's small model on TJ4D's range, classes and anchors
     - training.num_threads=1
     - training.val_split=test          # the synthetic TJ4D layout holds its clips out as `test`, like TJ4DRadSet
+    - tracking.continuation.enabled=true
     - data.image_size=[320, 200]
     - model.radar.pillar_size=[0.32, 0.32]
     - model.radar.max_points_per_pillar=8

@@ -12,7 +12,7 @@ from __future__ import annotations
 import copy
 import math
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Annotated, Any, Literal, Sequence
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -351,6 +351,25 @@ class EgoMotionConfig(_Strict):
     seed: int = 0
 
 
+class ContinuationConfig(_Strict):
+    """Track continuation: the output also holds the Kalman prediction of each established track that coasts through
+    the frame (no detection matched it) where the output has no box of its class near, scored from the track's own
+    past, ``track_score * score_decay ** misses``. An object that the detector loses for a few frames stays in the
+    output, at a score below that of its detections. Tracks coast for ``tracking.max_age`` frames at most."""
+
+    enabled: bool = False
+    min_hits: int = Field(3, ge=1)
+    """Matched frames a track needs before its predictions are output (a track born from one stray detection is
+    mostly a false one: docs/BENCHMARKS.md, ``m3det bench misses --tracks``)."""
+    min_track_score: float = Field(0.2, ge=0, le=1)
+    """Mean score of the track's matched detections it needs (the same benchmark: below 0.2, under a fifth of the
+    coasting tracks lie on an object)."""
+    score_decay: float = Field(0.5, gt=0, le=1)
+    """Per coasted frame, on the track's mean matched score."""
+    clear_distance: float = Field(1.0, ge=0)
+    """m: no prediction is output within this BEV centre distance of an output box of its class."""
+
+
 class TrackingConfig(_Strict):
     giou_thr_low: float = Field(-0.5, ge=-1, le=1)
     giou_thr_high: float = Field(0.0, ge=-1, le=1)
@@ -385,6 +404,7 @@ class TrackingConfig(_Strict):
     """Put the matched detection into the candidate set even when its GIoU is not above giou_thr_high or it is
     outside the top max_candidates (the paper's literal reading: no)."""
     ego_motion: EgoMotionConfig = Field(default_factory=EgoMotionConfig)
+    continuation: ContinuationConfig = Field(default_factory=ContinuationConfig)
 
     @model_validator(mode="after")
     def _thr(self) -> "TrackingConfig":
@@ -495,6 +515,15 @@ class EvaluationConfig(_Strict):
     """``m3det bench misses``: a detection finds an object when their BEV centres are at most this apart (m)."""
     misses_max_range: float = Field(50.0, gt=0)
     """``m3det bench misses``: objects farther than this from the camera are not counted (m; VoD annotates 50 m)."""
+    misses_track_distance: float = Field(1.5, gt=0)
+    """``m3det bench misses --tracks``: a coasting track holds an object when their BEV centres are at most this apart
+    (m); wider than ``misses_match_distance`` because a coasting box is the Kalman prediction, which drifts."""
+    misses_track_hits: list[Annotated[int, Field(ge=1)]] = Field(default_factory=lambda: [1, 3, 5, 10],
+                                                                 min_length=1)
+    """``m3det bench misses --tracks``: the rows' lowest matched-frame counts of a coasting track."""
+    misses_track_scores: list[Annotated[float, Field(ge=0, le=1)]] = Field(
+        default_factory=lambda: [0.0, 0.2, 0.3, 0.4], min_length=1)
+    """``m3det bench misses --tracks``: the rows' lowest mean matched-detection scores of a coasting track."""
     tracking_match: Literal["center_distance", "bev_iou"] = "center_distance"
     """How tracking metrics pair GT and tracks: 3D centre distance (nuScenes style) or BEV IoU."""
     tracking_max_distance: float = Field(2.0, gt=0)

@@ -55,3 +55,28 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def dropped_car(tmp_path_factory):
+    """One synthetic clip (8 frames) and its labels as detections with one near Car's line removed from frame 4:
+    ``(data root, detection folder, frame id of the removed line, the removed line)``."""
+    import shutil
+
+    from m3det.data.synthetic.config import SynthConfig
+    from m3det.data.synthetic.generate import generate
+
+    root = tmp_path_factory.mktemp("dropped_car")
+    generate(SynthConfig(clips=1, frames=8, seed=0, image_width=320, image_height=200), root / "d", overwrite=True)
+    det = root / "det"
+    shutil.copytree(root / "d" / "radar" / "training" / "label_2", det)
+    fid = sorted(p.stem for p in det.glob("*.txt"))[4]
+    lines = (det / f"{fid}.txt").read_text().splitlines()
+
+    def near_car(line: str) -> bool:  # fields 11 and 13: camera x and z of the bottom centre
+        f = line.split()
+        return f[0] == "Car" and (float(f[11]) ** 2 + float(f[13]) ** 2) ** 0.5 < 40
+
+    drop = next(i for i, ln in enumerate(lines) if near_car(ln))
+    (det / f"{fid}.txt").write_text("".join(ln + "\n" for i, ln in enumerate(lines) if i != drop))
+    return root / "d", det, fid, lines[drop]

@@ -1,4 +1,5 @@
-"""``m3det track --data DIR --det DIR [--gt DIR] [--json FILE]``: run the tracker over KITTI detection files."""
+"""``m3det track --data DIR --det DIR [--gt DIR] [--json FILE] [--continuation DIR]``: run the tracker over KITTI
+detection files."""
 
 from __future__ import annotations
 
@@ -33,6 +34,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--unscored-ok", action="store_true",
                         help="accept detection lines without a score (score 1), e.g. ground truth as detections")
     parser.add_argument("--plot", metavar="PNG", help="draw the trajectories in the world frame (BEV) to this file")
+    parser.add_argument("--continuation", metavar="DIR",
+                        help="write to DIR each frame's detections plus the coasting tracks that "
+                             "tracking.continuation outputs (down to model.head.score_threshold): the tracker-only "
+                             "baseline of the stream's continuation, for any detector's files")
     add_config_arguments(parser)
 
 
@@ -49,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"data.dataset: {cfg.data.dataset!r} in the config, but {args.data} is read as {kind}")
     if args.max_distance <= 0:
         raise ConfigError("--max-distance must be positive")
+    if args.continuation and Path(args.continuation).resolve() == Path(args.det).resolve():
+        raise ConfigError(f"--continuation {args.continuation}: the folder of --det; it would overwrite the input")
     ds = open_dataset(args.data, cfg, dataset=kind, load_images=False)
     frame_ids = [f for c in ds.clips() for f in c.frame_ids]
     detections = read_detections(args.det, ds, frame_ids, cfg, unscored_ok=args.unscored_ok)
@@ -67,6 +74,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"{'class':<12} {'MOTA':>7} {'IDF1':>7} {'IDsw':>5} {'GT':>6}")
         for name, m in metrics.items():
             print(f"{name:<12} {_fmt(m['MOTA'])} {_fmt(m['IDF1'])} {m['id_switches']:5d} {m['num_objects']:6d}")
+    if args.continuation:
+        from m3det.evaluation.kitti_format import write_detections
+        from m3det.tracking.offline import continued_detections
+
+        boxes = continued_detections(frames, detections, cfg, cfg.model.head.score_threshold)
+        for fid, b in boxes.items():
+            write_detections(args.continuation, fid, b, ds.read_calib(fid))
+        added = sum(len(b) - len(detections[f].scores) for f, b in boxes.items())
+        print(f"wrote {len(boxes)} detection files with {added} continued tracks to {args.continuation}")
     if args.plot:
         from m3det.tracking.plot import plot_trajectories
 

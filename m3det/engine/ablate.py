@@ -1,7 +1,9 @@
 """``m3det ablate``: the paper's ablation tables (VI-IX) and the honest controls, as config switches.
 
 The tables are data (``configs/ablations.yaml``, :class:`AblationTable`): each row is a stage-1 checkpoint, a
-stage-2 run with ``--set`` overrides, or stage 1 trained on for stage 2's epochs (control (a)). One run of a table:
+stage-2 run with ``--set`` overrides, stage 1 trained on for stage 2's epochs (control (a)), or stage 1's detections
+tracked with the row's ``tracking.continuation`` (``stage1_tracked``: what the tracker alone adds, no training).
+One run of a table:
 
 1. the stage-1 checkpoint (``--stage1``, or stage 1 trained from ``--config`` into ``OUT/stage1``);
 2. one stage-2 cache of the training split per LGA window size the rows need (``OUT/caches/K<k>``: the cache
@@ -33,7 +35,7 @@ from m3det.errors import ConfigError, DataError
 from m3det.io import atomic_write_json
 
 __all__ = ["ABLATIONS_FILE", "Variant", "AblationTable", "load_tables", "figures_from_score", "VariantResult",
-           "AblationReport", "run_ablation", "format_table", "mean_std", "beats"]
+           "AblationReport", "run_ablation", "format_table", "mean_std", "beats", "stage1_tracked_detections"]
 
 ABLATIONS_FILE = PRESETS_DIR / "ablations.yaml"
 """The default table definitions."""
@@ -52,7 +54,7 @@ class Variant(_Strict):
     """One row of a table."""
 
     name: str
-    kind: Literal["stage1", "stage2", "stage1_finetune"]
+    kind: Literal["stage1", "stage1_tracked", "stage2", "stage1_finetune"]
     marks: list[bool | str]
     set: list[str] = Field(default_factory=list)
 
@@ -173,20 +175,47 @@ class AblationReport:
 
 
 # ------------------------------------------------------------------------------------------------ runs
-def _score_run(run_dir: Path, cfg: Config, ds, val_ids: list[str]) -> dict:
-    """Figures of a finished run from the detection files of its final validation."""
-    from m3det.engine.run_dir import RunDir
-    from m3det.evaluation.kitti_format import read_label_folder
-    from m3det.evaluation.scoring import score_labels
-
-    det_dir = RunDir(run_dir).val_detections
+def _val_labels(cfg: Config, ds, val_ids: list[str]) -> dict:
+    """``{frame_id: KittiLabels}`` of the validation frames that have labels."""
     gt = {f: ds.raw_labels(f) for f in val_ids}
     gt = {f: g for f, g in gt.items() if g is not None}
     if not gt:
         raise DataError(ds.root, f"no frame of split {cfg.training.val_split!r} has labels to score against")
-    det = read_label_folder(det_dir, sorted(gt), require_score=True)
-    score = score_labels(gt, det, cfg.evaluation.protocol, cfg.evaluation)
-    return figures_from_score(score.result, cfg.evaluation.protocol)
+    return gt
+
+
+def _figures(cfg: Config, gt: dict, det: dict) -> dict:
+    from m3det.evaluation.scoring import score_labels
+
+    return figures_from_score(score_labels(gt, det, cfg.evaluation.protocol, cfg.evaluation).result,
+                              cfg.evaluation.protocol)
+
+
+def _score_run(run_dir: Path, cfg: Config, ds, val_ids: list[str]) -> dict:
+    """Figures of a finished run from the detection files of its final validation."""
+    from m3det.engine.run_dir import RunDir
+    from m3det.evaluation.kitti_format import read_label_folder
+
+    gt = _val_labels(cfg, ds, val_ids)
+    return _figures(cfg, gt, read_label_folder(RunDir(run_dir).val_detections, sorted(gt), require_score=True))
+
+
+def stage1_tracked_detections(cfg: Config, ds, frame_ids: list[str], out: Path) -> dict:
+    """``{frame_id: KittiLabels}``: stage 1's validation detections (``OUT/stage1_val_detections``) tracked clip by
+    clip, with the coasting tracks that ``cfg.tracking.continuation`` outputs added
+    (:func:`m3det.tracking.offline.continued_detections`)."""
+    from m3det.evaluation.kitti_format import camera_detections
+    from m3det.tracking.offline import continued_detections, read_detections, run_tracker
+
+    dets = read_detections(out / "stage1_val_detections", ds, frame_ids, cfg)
+    boxes = continued_detections(run_tracker(ds, dets, cfg), dets, cfg, cfg.model.head.score_threshold)
+    return {f: camera_detections(b, ds.read_calib(f)) for f, b in boxes.items()}
+
+
+def _score_stage1_tracked(cfg: Config, ds, val_ids: list[str], out: Path) -> dict:
+    """Figures of :func:`stage1_tracked_detections` on the labelled validation frames."""
+    gt = _val_labels(cfg, ds, val_ids)
+    return _figures(cfg, gt, stage1_tracked_detections(cfg, ds, sorted(gt), out))
 
 
 def _train_or_resume(cfg: Config, data: Path, run_dir: Path, stage: str, device: str | None, progress: bool,
@@ -344,11 +373,15 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
             caches[K] = root
         return caches[K]
 
-    stage1_figures = {v.name: _evaluate_stage1(cfg1, stage1, ds, val_ids, device, out, progress)
-                      for v in table.variants if v.kind == "stage1"}  # first: a bad split fails before any training
+    untrained = ("stage1", "stage1_tracked")
+    if any(v.kind in untrained for v in table.variants):  # first: a bad split fails before any training
+        stage1_eval = _evaluate_stage1(cfg1, stage1, ds, val_ids, device, out, progress)
+    stage1_figures = {v.name: stage1_eval if v.kind == "stage1" else
+                      _score_stage1_tracked(checkpoint_config(stage1, overrides + list(v.set)), ds, val_ids, out)
+                      for v in table.variants if v.kind in untrained}
     planned: dict[str, list[_Run]] = {}
     for v in table.variants:
-        if v.kind == "stage1":
+        if v.kind in untrained:
             continue
         for seed in range(n_seeds):
             run_dir = out / "runs" / v.name / f"seed{seed}"
@@ -366,7 +399,7 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
 
     results = []
     for v in table.variants:
-        if v.kind == "stage1":
+        if v.kind in untrained:
             results.append(VariantResult(v, [cfg1.training.seed], [stage1_figures[v.name]], [str(stage1)]))
             continue
         runs = planned[v.name]

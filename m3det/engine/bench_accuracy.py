@@ -96,17 +96,25 @@ def _stage2_table(seeds: int):
     from m3det.engine.ablate import AblationTable, Variant
 
     return AblationTable(title="stage 1 vs stage 1 + M3", layout="marks", columns=["Model"], seeds=seeds,
-                         per_class=True, variants=[Variant(name="stage1", kind="stage1", marks=["stage 1"]),
-                                                   Variant(name="stage2", kind="stage2", marks=["stage 1 + M3"])])
+                         per_class=True, variants=[
+                             Variant(name="stage1", kind="stage1", marks=["stage 1"]),
+                             Variant(name="stage1_tracked", kind="stage1_tracked",
+                                     marks=["stage 1 + track continuation"],
+                                     set=["tracking.continuation.enabled=true"]),
+                             Variant(name="stage2", kind="stage2", marks=["stage 1 + M3"])])
 
 
 def _rescore(det_dir: Path, ds, cfg) -> dict:
     from m3det.evaluation.kitti_format import frame_ids_in, read_label_folder
-    from m3det.evaluation.scoring import score_labels
 
     fids = frame_ids_in(det_dir)
-    det = read_label_folder(det_dir, fids, require_score=True)
-    gt = {f: ds.raw_labels(f) for f in fids}
+    return _score(read_label_folder(det_dir, fids, require_score=True), ds, cfg)
+
+
+def _score(det: dict, ds, cfg) -> dict:
+    from m3det.evaluation.scoring import score_labels
+
+    gt = {f: ds.raw_labels(f) for f in det}
     return score_labels(gt, det, cfg.evaluation.protocol, cfg.evaluation).result
 
 
@@ -133,8 +141,9 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
     ``jobs``: trained runs at a time (:func:`m3det.engine.ablate.run_ablation`)."""
     from m3det.config import load as load_config
     from m3det.data.registry import open_dataset
-    from m3det.engine.ablate import format_table, load_tables, run_ablation
+    from m3det.engine.ablate import format_table, load_tables, run_ablation, stage1_tracked_detections
     from m3det.engine.run_dir import RunDir
+    from m3det.evaluation.kitti_format import frame_ids_in
     from m3det.io import atomic_write_json, atomic_write_text
 
     out = Path(out)
@@ -156,9 +165,14 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
                               overrides=sets, seeds=acc.seeds, device=device, progress=progress, jobs=jobs)
         cfg = load_config(acc.tj4d.preset, sets)
         ds = open_dataset(data, cfg, load_images=False)
-        rows = {"Stage 1": [_rescore(out / "tj4d" / "stage1_val_detections", ds, cfg)],
+        s1_dir = out / "tj4d" / "stage1_val_detections"
+        by_name = {r.variant.name: r for r in report.results}
+        tracked_cfg = load_config(acc.tj4d.preset, [*sets, *by_name["stage1_tracked"].variant.set])
+        rows = {"Stage 1": [_rescore(s1_dir, ds, cfg)],
+                "Stage 1 + track continuation": [_score(stage1_tracked_detections(
+                    tracked_cfg, ds, frame_ids_in(s1_dir), out / "tj4d"), ds, cfg)],
                 "Stage 1 + M3": [_rescore(RunDir(Path(d)).val_detections, ds, cfg)
-                                 for d in report.results[1].run_dirs]}
+                                 for d in by_name["stage2"].run_dirs]}
         figures["tj4d"] = {"rows": rows, "ablation": report.as_dict()}
         md += ["## TJ4D layout (Table III layout, TJ4D protocol)", "", tj4d_table(rows, list(cfg.data.classes)), ""]
     figures["markdown"] = "\n".join(md)

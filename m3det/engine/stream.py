@@ -49,7 +49,8 @@ from m3det.tracking.assemble import assemble_trajectories
 from m3det.tracking.ego_motion import WorldFrame
 from m3det.tracking.memory_bank import BankFrame, MemoryBank
 from m3det.tracking.records import FrameTracks
-from m3det.tracking.tracker import Tracker, TrackerDetections
+from m3det.tracking.continuation import continuation
+from m3det.tracking.tracker import Tracker, TrackerDetections, TrackerFrameOutput
 
 __all__ = ["stream_order", "starts_new_clip", "tracker_detections", "without_targets", "ClipTracker",
            "M3Detector", "StreamPredict", "stream_predict"]
@@ -117,11 +118,14 @@ class ClipTracker:
         self.world = WorldFrame(cfg.tracking.world_frame, cfg.tracking)
         self.max_gap_s = cfg.data.max_gap_s
         self.last: tuple[str, float] | None = None
+        self.output: TrackerFrameOutput | None = None
+        """The tracker's full output of the last tracked frame (the record keeps only what stage 2 reads)."""
 
     def reset(self) -> None:
         self.tracker.reset()
         self.world.reset()
         self.last = None
+        self.output = None
 
     def begins_clip(self, frame: Frame) -> bool:
         """Whether ``frame`` starts a new clip after the last tracked frame (then :meth:`step` resets first)."""
@@ -133,6 +137,7 @@ class ClipTracker:
             self.reset()
         out = self.tracker.step(tracker_detections(dets), frame.time, self.world.pose(frame))
         self.last = (frame.clip, float(frame.time))
+        self.output = out
         return FrameTracks.from_tracker_output(out)
 
 
@@ -289,7 +294,30 @@ class M3Detector(nn.Module):
                 pred = self.stage2(output.global_bev, traj, None, base=base, steps=steps)
         with t("stage-2 detection"):  # the head where it has not run yet, decoding, NMS
             dets = self.stage2.detect(pred) if pred is not None else self.stage2.detect_cells(output.global_bev, cells)
+        if self.cfg.tracking.continuation.enabled:
+            with t("track continuation"):
+                dets = self._continue_tracks(dets, st.tracker.output, frame.frame_id)
         return dets, batch, output
+
+    def _continue_tracks(self, dets: Detections, out: TrackerFrameOutput, frame_id: str) -> Detections:
+        """``dets`` and the coasting tracks' predictions that ``tracking.continuation`` outputs beside them, down to
+        the same score threshold. Control (c) judges each track by another track's past, as its stage 2 reads
+        another track's history steps."""
+        history_of = None
+        if self.cfg.model.stage2.control_shuffle_history and len(out.track_ids) > 1:
+            from m3det.engine.stage2_data import history_cycle, shuffle_generator
+
+            gen = shuffle_generator(self.cfg.training.seed, frame_id, "continuation")
+            history_of = history_cycle(torch.zeros(len(out.track_ids), dtype=torch.int64), gen).numpy()
+        c = continuation(out, dets.boxes.detach().cpu().numpy(), dets.labels.cpu().numpy(),
+                         self.cfg.tracking.continuation, history_of)
+        dev = dets.boxes.device
+        extra = Detections(torch.as_tensor(c.boxes, dtype=dets.boxes.dtype, device=dev),
+                           torch.as_tensor(c.scores, dtype=dets.scores.dtype, device=dev),
+                           torch.as_tensor(c.labels, dtype=dets.labels.dtype, device=dev),
+                           torch.as_tensor(out.bev_index[c.rows], dtype=torch.int64, device=dev),
+                           torch.zeros(len(c), dtype=torch.int64, device=dev))
+        return Detections.cat([dets, extra.above(self.cfg.model.head.score_threshold)])
 
     def shares_head(self) -> bool:
         """Whether stage 2's head holds stage 1's weights (``train_head: false``), so stage 1's raw predictions

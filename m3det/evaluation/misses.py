@@ -12,6 +12,13 @@ recoverable misses it finds (*recovered*), the other misses it finds, and the ba
 The same object is followed through the frames by its track id, so the labels' second field must be one
 (``data.label_field2: track_id``, the synthetic data's layout; VoD and TJ4DRadSet labels hold a moving flag there).
 A centre-distance rule rather than the protocol's IoU: this counts where objects are seen at all, not AP.
+
+With ``--tracks`` the tracker (the config's ``tracking`` section) also runs over the base set, and the command
+reports what a trajectory-level head could do with the tracks that coast through a frame (carried on their Kalman
+prediction, no detection matched): how many of the base set's misses such a track holds (its centre within
+``evaluation.misses_track_distance`` of the object), and, by the track's matched-frame count and mean matched
+score, how many coasting track-frames lie on a labelled object at all (their precision). ``--set
+tracking.max_age=N`` looks further than the preset's coasting limit.
 """
 
 from __future__ import annotations
@@ -27,7 +34,8 @@ import numpy as np
 from m3det.data.labels import KittiLabels
 from m3det.errors import ConfigError
 
-__all__ = ["ObjectFrame", "object_frames", "found", "MissCounts", "count_misses", "format_misses"]
+__all__ = ["ObjectFrame", "object_frames", "found", "MissCounts", "count_misses", "format_misses", "CoastingTrack",
+           "coasting_tracks", "CoastingRow", "CoastingCounts", "count_coasting", "format_coasting"]
 
 HELP = ("objects a detector misses now but found in the previous frames (what a multi-frame stage can recover), "
         "and which other detection sets recover them")
@@ -144,6 +152,119 @@ def format_misses(c: MissCounts, groups: Sequence[str]) -> str:
     return "\n".join(rows)
 
 
+# ---------------------------------------------------------------------------------------- coasting tracks
+@dataclass(frozen=True)
+class CoastingTrack:
+    """A track carried through a frame without a matched detection: its Kalman prediction's BEV centre (camera x,
+    z), class, frames since its last match, matched frames so far and mean matched-detection score."""
+
+    frame_id: str
+    name: str
+    x: float
+    z: float
+    misses: int
+    hits: int
+    mean_score: float
+
+
+def coasting_tracks(frames, camera_from_radar: Mapping[str, np.ndarray], classes: Sequence[str]
+                    ) -> list[CoastingTrack]:
+    """The coasting tracks of the tracker's output ``frames`` (:func:`m3det.tracking.offline.run_tracker`).
+
+    Args:
+        camera_from_radar: ``{frame_id: T_camera_radar [4, 4]}``, to put each track's centre in the camera frame
+            the labels use.
+        classes: the class names of the tracker's label ids.
+    """
+    from m3det.geometry.boxes import radar_to_camera_boxes
+
+    out = []
+    for ft in frames:
+        o = ft.output
+        rows = np.flatnonzero(~o.matched)
+        if not len(rows):
+            continue
+        loc, _, _ = radar_to_camera_boxes(o.boxes_ego[rows], camera_from_radar[ft.frame_id])
+        for k, r in enumerate(rows):
+            out.append(CoastingTrack(ft.frame_id, str(classes[int(o.labels[r])]), float(loc[k, 0]), float(loc[k, 2]),
+                                     int(o.misses[r]), int(o.hits[r]), float(o.track_scores[r])))
+    return out
+
+
+@dataclass(frozen=True)
+class CoastingRow:
+    """The coasting track-frames with at least ``min_hits`` matched frames and a mean score of at least
+    ``min_score``: how many, how many lie on a labelled object of their class, how many base misses they hold."""
+
+    min_hits: int
+    min_score: float
+    tracks: int
+    on_objects: int
+    misses_held: int
+
+    @property
+    def precision(self) -> float:
+        return self.on_objects / self.tracks if self.tracks else float("nan")
+
+
+@dataclass
+class CoastingCounts:
+    """The base set's misses, those a coasting track holds (in all, and by the track's frames since its last
+    match), and one :class:`CoastingRow` per (matched frames, mean score) threshold pair."""
+
+    missed: int
+    held: int
+    held_by_misses: dict[int, int]
+    rows: list[CoastingRow]
+
+    def as_dict(self) -> dict:
+        return {"missed": self.missed, "held": self.held, "held_by_misses": self.held_by_misses,
+                "rows": [{**asdict(r), "precision": r.precision} for r in self.rows]}
+
+
+def count_coasting(objects: Sequence[ObjectFrame], base: np.ndarray, tracks: Sequence[CoastingTrack],
+                   distance: float, min_hits: Sequence[int], min_scores: Sequence[float]) -> CoastingCounts:
+    """Tally :class:`CoastingCounts`: a track is on an object when an object-frame of its frame and class lies within
+    ``distance`` (BEV); it holds every such object the base set misses (an object held by two tracks counts once)."""
+    by_frame: dict[str, list[int]] = {}
+    for i, o in enumerate(objects):
+        by_frame.setdefault(o.frame_id, []).append(i)
+    near = []  # per track: the object-frames it lies on
+    for t in tracks:
+        near.append([i for i in by_frame.get(t.frame_id, ()) if objects[i].name == t.name
+                     and math.hypot(objects[i].x - t.x, objects[i].z - t.z) <= distance])
+    missed = {i for i in range(len(objects)) if not base[i]}
+    first_held: dict[int, int] = {}  # base miss -> fewest frames since the last match of a track holding it
+    for t, objs in zip(tracks, near):
+        for i in objs:
+            if i in missed:
+                first_held[i] = min(first_held.get(i, t.misses), t.misses)
+    by_misses: dict[int, int] = {}
+    for m in first_held.values():
+        by_misses[m] = by_misses.get(m, 0) + 1
+    rows = []
+    for h in min_hits:
+        for s in min_scores:
+            keep = [objs for t, objs in zip(tracks, near) if t.hits >= h and t.mean_score >= s]
+            held = {i for objs in keep for i in objs if i in missed}
+            rows.append(CoastingRow(int(h), float(s), len(keep), sum(bool(objs) for objs in keep), len(held)))
+    return CoastingCounts(len(missed), len(first_held), dict(sorted(by_misses.items())), rows)
+
+
+def format_coasting(c: CoastingCounts) -> str:
+    """A summary line and a markdown table of :class:`CoastingCounts`."""
+    share = c.held / c.missed if c.missed else float("nan")
+    by = ", ".join(f"{m}: {n}" for m, n in c.held_by_misses.items()) or "none"
+    lines = [f"base misses held by a coasting track: {c.held} of {c.missed} ({share:.1%}); by frames since the "
+             f"track's last match: {by}",
+             "| matched frames >= | mean score >= | coasting track-frames | on an object | precision | "
+             "base misses held |", "|---|---|---|---|---|---|"]
+    for r in c.rows:
+        lines.append(f"| {r.min_hits} | {r.min_score:g} | {r.tracks} | {r.on_objects} | {r.precision:.2f} | "
+                     f"{r.misses_held} |")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------------------------------ command
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3det.cli import add_config_arguments
@@ -158,6 +279,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="lowest score of a detection that counts (default: model.head.score_threshold)")
     parser.add_argument("--window", type=int, default=None,
                         help="previous frames a miss may be found in (default: model.stage2.num_frames - 1)")
+    parser.add_argument("--tracks", action="store_true",
+                        help="also track the base set (the config's tracking section) and count the misses its "
+                             "coasting tracks hold, and how many coasting tracks lie on an object "
+                             "(evaluation.misses_track_*)")
 
 
 def _named(spec: str) -> tuple[str, str]:
@@ -196,6 +321,20 @@ def run(args: argparse.Namespace) -> int:
     print(f"base: {base_name}; {len(fids)} frames, score >= {score:g}, window {window} frames, "
           f"match within {ev.misses_match_distance:g} m")
     print(format_misses(counts, [*cfg.data.classes, *bands, "all"]))
+    result = {"base": base_name, "score": score, "window": window, **counts.as_dict()}
+    if args.tracks:
+        from m3det.tracking.offline import read_detections, run_tracker
+
+        frames = run_tracker(ds, read_detections(sets[0][1], ds, fids, cfg), cfg)
+        tracks = coasting_tracks(frames, {ft.frame_id: ds.read_calib(ft.frame_id).T_camera_radar for ft in frames},
+                                 cfg.data.classes)
+        coasting = count_coasting(objects, flags[base_name], tracks, ev.misses_track_distance, ev.misses_track_hits,
+                                  ev.misses_track_scores)
+        print(f"\ncoasting tracks of {base_name} (tracking.max_age {cfg.tracking.max_age}, birth score >= "
+              f"{cfg.tracking.birth_score_threshold:g}, within {ev.misses_track_distance:g} m):")
+        print(format_coasting(coasting))
+        result["tracks"] = {"max_age": cfg.tracking.max_age, "distance": ev.misses_track_distance,
+                            **coasting.as_dict()}
     if args.json:
-        atomic_write_json(args.json, {"base": base_name, "score": score, "window": window, **counts.as_dict()})
+        atomic_write_json(args.json, result)
     return 0

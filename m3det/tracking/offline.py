@@ -23,7 +23,7 @@ from m3det.tracking.ego_motion import WorldFrame
 from m3det.tracking.tracker import Tracker, TrackerDetections, TrackerFrameOutput
 
 __all__ = ["FrameTracks", "map_class_names", "read_detections", "read_gt_tracks", "run_tracker",
-           "tracks_to_json", "evaluate_tracks"]
+           "tracks_to_json", "evaluate_tracks", "continued_detections"]
 
 
 @dataclass
@@ -176,4 +176,23 @@ def _bev_only(boxes: Boxes3D) -> Boxes3D:
     """The boxes with z = 0, so that a centre distance is the BEV centre distance."""
     out = boxes.select(np.arange(len(boxes)))
     out.boxes[:, 2] = 0.0
+    return out
+
+
+def continued_detections(frames: list[FrameTracks], detections: Mapping[str, TrackerDetections], cfg,
+                         score_threshold: float) -> dict[str, Boxes3D]:
+    """``{frame_id: Boxes3D}`` radar-frame boxes: each tracked frame's detections and the coasting tracks that
+    ``cfg.tracking.continuation`` outputs beside them (:func:`m3det.tracking.continuation.continuation`) scoring at
+    least ``score_threshold``, the tracker-only counterpart of the stream's continuation."""
+    from m3det.tracking.continuation import continuation
+
+    classes = np.asarray(cfg.data.classes, dtype=object)
+    out = {}
+    for ft in frames:
+        det = detections[ft.frame_id]
+        c = continuation(ft.output, det.boxes, det.labels, cfg.tracking.continuation)
+        keep = c.scores >= score_threshold
+        out[ft.frame_id] = Boxes3D(np.concatenate([det.boxes, c.boxes[keep]]),
+                                   classes[np.concatenate([det.labels, c.labels[keep]])],
+                                   scores=np.concatenate([det.scores, c.scores[keep]]))
     return out

@@ -207,3 +207,66 @@ def test_parallel_runs_raise_the_first_failure(tmp_path_factory, tmp_path):
     with pytest.raises(DataError) as err:
         _train_runs([_Run(cfg, tmp_path / f"bad{i}", "stage1", i) for i in range(2)], empty, "cpu", False, jobs=2)
     assert str(empty) in str(err.value) and err.value.path is not None
+
+
+def test_stage1_tracked_scores_stage1_files_with_the_continued_tracks(dropped_car, tmp_path, monkeypatch):
+    """The labels as stage 1's files, one car removed in one frame: the row scores exactly the boxes that
+    ``m3det track --continuation`` writes for those files (the continued car among them)."""
+    import shutil
+
+    import numpy as np
+
+    from m3det.cli import main
+    from m3det.data.registry import open_dataset
+    from m3det.engine import ablate
+    from m3det.evaluation.kitti_format import read_label_folder
+
+    data, det, _, _ = dropped_car
+    shutil.copytree(det, tmp_path / "stage1_val_detections")
+    sets = ["training.val_split=train", "tracking.continuation.enabled=true"]
+    cfg = load_config("synthetic", sets)
+    ds = open_dataset(data, cfg, load_images=False)
+    ids = ds.frame_ids("train")
+    scored = {}
+    monkeypatch.setattr(ablate, "_figures", lambda cfg, gt, det: scored.update(det) or {"eaa": {}})
+    ablate._score_stage1_tracked(cfg, ds, ids, tmp_path)
+    assert main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic",
+                 "--continuation", str(tmp_path / "cont"), *[a for s in sets for a in ("--set", s)]]) == 0
+    files = read_label_folder(tmp_path / "cont", ids, require_score=True)
+    assert sorted(scored) == sorted(files) == sorted(ids)
+    continued = 0
+    for f in ids:
+        a, b = scored[f], files[f]
+        assert a.names.tolist() == b.names.tolist(), f
+        np.testing.assert_allclose(a.loc, b.loc, atol=1e-3)
+        np.testing.assert_allclose(a.score, b.score, atol=1e-4)
+        continued += int((a.score < 1).sum())
+    assert continued >= 1  # the labels score 1; a continued track scores its mean (1) * 0.5
+
+
+def test_tracker_only_rows_train_nothing_and_track_with_their_own_settings(tmp_path_factory, tmp_path, monkeypatch):
+    """kind stage1_tracked: scored from stage 1's files with the row's ``set`` (and the command's overrides)."""
+    from m3det.engine import ablate
+    from m3det.engine.ablate import AblationTable, Variant
+
+    world = make_world(tmp_path_factory.getbasetemp() / "stage2")
+    table = AblationTable(title="t", layout="marks", columns=["Model"], variants=[
+        Variant(name="stage1", kind="stage1", marks=["stage 1"]),
+        Variant(name="off", kind="stage1_tracked", marks=["off"], set=["tracking.continuation.enabled=false"]),
+        Variant(name="on", kind="stage1_tracked", marks=["on"], set=["tracking.continuation.min_hits=2"])])
+    seen = []
+    real = ablate._score_stage1_tracked
+
+    def spy(cfg, ds, val_ids, out):
+        seen.append((cfg.tracking.continuation.enabled, cfg.tracking.continuation.min_hits, cfg.training.num_threads))
+        assert (out / "stage1_val_detections").is_dir()  # stage 1 was scored first, its files are there
+        return real(cfg, ds, val_ids, out)
+
+    monkeypatch.setattr(ablate, "_score_stage1_tracked", spy)
+    over = ["training.num_threads=1", "training.eval_batch_size=1", "tracking.continuation.enabled=true"]
+    report = run_ablation("t", table, world.data, tmp_path / "abl", stage1=world.stage1, overrides=over,
+                          progress=False)
+    assert seen == [(False, 3, 1), (True, 2, 1)]
+    assert [r.variant.name for r in report.results] == ["stage1", "off", "on"]
+    assert all(len(r.figures) == 1 for r in report.results)
+    assert not (tmp_path / "abl" / "runs").exists()  # nothing trained

@@ -33,3 +33,22 @@ def test_unknown_detector_is_refused_at_load():
 def test_bad_tj4d_override_is_refused_at_load():
     with pytest.raises(ConfigError, match=r"tj4d\.overrides: .*training\.lr"):
         load_accuracy_config(None, ["tj4d.overrides=[training.lr=-1]"])
+
+
+def test_a_tiny_tj4d_part_runs_end_to_end_with_the_tracker_only_row(tmp_path):
+    """The TJ4D part on a few frames (one training step a stage): its table holds stage 1, stage 1 + track
+    continuation and stage 1 + M3, each scored with the TJ4D protocol (3D and BEV AP per class with Truck)."""
+    from m3det.engine.bench_accuracy import run_accuracy
+
+    steps = ["training.epochs=1", "training.stage2_epochs=1", "training.max_steps=1", "training.eval_batch_size=1",
+             "cache.dtype=float32"]
+    acc = load_accuracy_config(None, ["seeds=1", "vod.detectors=[]",
+                                      "tj4d.synth={clips: 3, frames: 6, layout: tj4d, image_width: 320, "
+                                      "image_height: 200}"])
+    acc = acc.model_copy(update={"tj4d": acc.tj4d.model_copy(update={"overrides": [*acc.tj4d.overrides, *steps]})})
+    figs = run_accuracy(acc, tmp_path / "acc", progress=False)
+    rows = figs["tj4d"]["rows"]
+    assert list(rows) == ["Stage 1", "Stage 1 + track continuation", "Stage 1 + M3"]
+    for results in rows.values():
+        assert len(results) == 1 and set(results[0]["3d"]) >= {"Car", "Pedestrian", "Cyclist", "Truck", "mAP"}
+    assert "| Stage 1 + track continuation |" in figs["markdown"]

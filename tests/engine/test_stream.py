@@ -336,3 +336,42 @@ def test_step_scores_reach_mstr_while_streaming(world, monkeypatch):
         assert got is not None and got.shape == traj.ref_valid.shape
         assert torch.equal(got, torch.where(traj.ref_valid, traj.step_score, 0.0))
     assert len(seen) == 8 and any(bool((s > 0).any()) for s in seen)
+
+
+@pytest.mark.parametrize("control_c", [False, True])
+def test_track_continuation_appends_the_coasting_tracks_it_picks(world, control_c):
+    """``tracking.continuation``: each streamed frame holds stage 2's detections as without it, then the coasting
+    tracks that :func:`continuation` picks from the frame's tracker output above the output threshold; under
+    control (c) each track judged by the past of the track the frame's seeded cycle gives it."""
+    from m3det.engine.stage2_data import history_cycle, shuffle_generator
+    from m3det.tracking.continuation import continuation
+
+    extra = ["model.stage2.control_shuffle_history=true"] if control_c else []
+    off, _ = restore_stage2(world, *extra)
+    cont = ["tracking.continuation.enabled=true", "tracking.continuation.min_hits=1",
+            "tracking.continuation.min_track_score=0", "tracking.continuation.score_decay=1"]
+    on, cfg = restore_stage2(world, *extra, *cont)
+    ds = open_dataset(world.data, cfg, load_images=True)
+    thr = cfg.model.head.score_threshold
+    added = 0
+    for model in (off, on):
+        model.eval()
+        model.reset()
+    for fid in ds.clips()[0].frame_ids:
+        frame = ds.read(fid)
+        with torch.no_grad():
+            d_off, d_on = off.step(frame), on.step(frame)
+        n = len(d_off)
+        assert torch.equal(d_on.boxes[:n], d_off.boxes) and torch.equal(d_on.scores[:n], d_off.scores)
+        out = on.clip_tracker.output
+        history_of = None
+        if control_c and len(out.track_ids) > 1:
+            gen = shuffle_generator(cfg.training.seed, fid, "continuation")
+            history_of = history_cycle(torch.zeros(len(out.track_ids), dtype=torch.int64), gen).numpy()
+        want = continuation(out, d_off.boxes.numpy(), d_off.labels.numpy(), cfg.tracking.continuation, history_of)
+        keep = want.scores >= thr
+        np.testing.assert_allclose(d_on.boxes[n:].numpy(), want.boxes[keep], rtol=1e-6, atol=1e-5)
+        np.testing.assert_allclose(d_on.scores[n:].numpy(), want.scores[keep], rtol=1e-6)
+        assert d_on.labels[n:].tolist() == want.labels[keep].tolist()
+        added += int(keep.sum())
+    assert added > 0  # some coasting track was continued, so the comparison above is not vacuous

@@ -85,3 +85,40 @@ def test_the_labels_as_detections_miss_nothing(tmp_path, capsys):
     assert res["base"] == "gt" and res["objects"]["all"] > 0
     assert res["missed"]["all"] == 0 and res["others"]["again"]["all"] == [0, 0, 0]
     assert "| all |" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------------------ coasting tracks
+def test_coasting_tracks_on_objects_and_held_misses_by_hand():
+    from m3det.evaluation.misses import CoastingTrack, count_coasting
+
+    objs = object_frames(CLIPS, GT, ["Car", "Pedestrian"], 50.0)
+    base = found(objs, BASE, 0.1, 1.0)  # car missed in frames 2 and 3, the pedestrian in all five: 7 misses
+    tracks = [
+        CoastingTrack("00002", "Car", 0.0, 11.0, misses=1, hits=2, mean_score=0.7),  # 1 m off: holds car @ 2
+        CoastingTrack("00003", "Car", 0.0, 11.4, misses=2, hits=2, mean_score=0.4),  # holds car @ 3
+        CoastingTrack("00003", "Car", 0.0, 10.2, misses=1, hits=1, mean_score=0.1),  # car @ 3 again: counted once
+        CoastingTrack("00002", "Pedestrian", 3.0, 22.0, misses=1, hits=3, mean_score=0.9),  # 2 m off: on nothing
+        CoastingTrack("00002", "Car", 3.0, 20.0, misses=1, hits=3, mean_score=0.9),  # on the pedestrian: wrong class
+        CoastingTrack("00004", "Car", 0.0, 10.0, misses=1, hits=5, mean_score=0.5),  # on the car, which base found
+    ]
+    c = count_coasting(objs, base, tracks, distance=1.5, min_hits=[1, 2], min_scores=[0.0, 0.5])
+    assert (c.missed, c.held) == (7, 2)
+    assert c.held_by_misses == {1: 2}  # car @ 3 is held by a track one frame after its last match, too
+    got = {(r.min_hits, r.min_score): (r.tracks, r.on_objects, r.misses_held) for r in c.rows}
+    assert got == {(1, 0.0): (6, 4, 2), (1, 0.5): (4, 2, 1), (2, 0.0): (5, 3, 2), (2, 0.5): (4, 2, 1)}
+    assert c.rows[0].precision == pytest.approx(4 / 6)
+
+
+def test_a_dropped_detection_is_held_by_its_coasting_track(dropped_car, tmp_path, capsys):
+    """The labels as detections with one mid-clip object line removed: the only miss, and its track coasts on it."""
+    import json
+
+    data, det, _, _ = dropped_car
+    out = tmp_path / "m.json"
+    assert main(["bench", "misses", "--data", str(data), "--split", "train", "--det", f"d={det}",
+                 "--score", "0", "--tracks", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())["tracks"]
+    assert res["missed"] == 1 and res["held"] == 1 and res["held_by_misses"] == {"1": 1}
+    first = res["rows"][0]
+    assert (first["min_hits"], first["min_score"], first["misses_held"]) == (1, 0.0, 1)
+    assert "base misses held by a coasting track: 1 of 1" in capsys.readouterr().out

@@ -117,3 +117,31 @@ def test_track_scores_against_track_ids(tj4d_root, tmp_path):
     _tiny_dataset(root2, tj4d_root, gt_ids=[1, 99])
     res2 = _score(root2, tmp_path, "--set", "tracking.birth_score_threshold=0")
     assert res2["clips"] == res["clips"]
+
+
+def test_continuation_adds_the_dropped_car_back_and_keeps_the_input(dropped_car, tmp_path, capsys):
+    """Labels as detections (score 1) with one car removed in one frame: the continued files hold every input box of
+    the configured classes, and in that frame the car's prediction, scored 1 * 0.5 (its mean, one coasted frame)."""
+    from m3det.evaluation.kitti_format import read_label_file
+
+    data, det, fid, dropped = dropped_car
+    classes = {"Car", "Pedestrian", "Cyclist"}
+    out = tmp_path / "cont"
+    before = {p.name: p.read_text() for p in det.glob("*.txt")}
+    assert main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic", "--continuation",
+                 str(out), "--set", "tracking.continuation.enabled=true"]) == 0
+    assert {p.name: p.read_text() for p in det.glob("*.txt")} == before  # the input is untouched
+    continued = 0
+    for p in sorted(det.glob("*.txt")):
+        n_in = sum(str(n) in classes for n in read_label_file(p, require_score=True).names)
+        got = read_label_file(out / p.name, require_score=True)
+        assert int((got.score == 1).sum()) == n_in, p.name  # every input box, as it was
+        new = got.score < 1
+        continued += int(new.sum())
+        if p.stem == fid:  # the dropped car is among this frame's continued boxes, at score 0.5
+            f = dropped.split()
+            d = np.hypot(got.loc[:, 0] - float(f[11]), got.loc[:, 2] - float(f[13]))
+            assert np.any(new & (d < 1.0) & (got.names == "Car") & np.isclose(got.score, 0.5))
+    assert continued >= 1 and f"with {continued} continued tracks" in capsys.readouterr().out
+    rc = main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic", "--continuation", str(det)])
+    assert rc == 2 and "overwrite the input" in capsys.readouterr().err
