@@ -43,7 +43,7 @@ tracking:                            # with fusion_scope tracks: the measured co
                                      # were seen only below 0.3 in the frames before (BENCHMARKS, session 3)
   max_age: 4                         # a coasting track reaches stage 2 for 4 missed frames (the bank's n - 1)
   continuation:                      # coasting tracks' predictions join the output (BENCHMARKS, session 14:
-    enabled: true                    # stage 2 33.98 -> 34.84 over 5 seeds; stage 1 + tracker 30.41 -> 32.27)
+    enabled: true                    # stage 2 33.98 -> 34.84 over 5 seeds; stage 1 + tracker 30.41 -> 32.21)
 training:
   batch_size: 4
   epochs: 12

@@ -362,8 +362,8 @@ class ContinuationConfig(_Strict):
     """Matched frames a track needs before its predictions are output (a track born from one stray detection is
     mostly a false one: docs/BENCHMARKS.md, ``m3det bench misses --tracks``)."""
     min_track_score: float = Field(0.2, ge=0, le=1)
-    """Mean score of the track's matched detections it needs (the same benchmark: below 0.2, under a fifth of the
-    coasting tracks lie on an object)."""
+    """Mean score of the track's matched detections it needs (the same benchmark, synthetic stage 1: of the coasting
+    tracks with a mean below 0.2, 6 % lie on an object; with 3 matches and at least 0.2, 36 %)."""
     score_decay: float = Field(0.5, gt=0, le=1)
     """Per coasted frame, on the track's mean matched score."""
     clear_distance: float = Field(1.0, ge=0)

@@ -35,8 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="accept detection lines without a score (score 1), e.g. ground truth as detections")
     parser.add_argument("--plot", metavar="PNG", help="draw the trajectories in the world frame (BEV) to this file")
     parser.add_argument("--continuation", metavar="DIR",
-                        help="write to DIR each frame's detections plus the coasting tracks that "
-                             "tracking.continuation outputs (down to model.head.score_threshold): the tracker-only "
+                        help="write to DIR each frame's detections plus the coasting tracks that track continuation "
+                             "outputs (turned on here; the rest of tracking.continuation applies; down to "
+                             "model.head.score_threshold, through the protocol's output filter): the tracker-only "
                              "baseline of the stream's continuation, for any detector's files")
     add_config_arguments(parser)
 
@@ -49,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
     if kind is None and not args.config:
         raise DataError(args.data, "cannot tell the dataset type from the layout; pass --dataset vod|tj4d")
     cfg = load_config(args, default=kind or "vod")
+    if args.continuation:
+        cfg.tracking.continuation.enabled = True
     kind = kind or cfg.data.dataset
     if cfg.data.dataset != kind:
         raise ConfigError(f"data.dataset: {cfg.data.dataset!r} in the config, but {args.data} is read as {kind}")
@@ -78,10 +81,10 @@ def run(args: argparse.Namespace) -> int:
         from m3det.evaluation.kitti_format import write_detections
         from m3det.tracking.offline import continued_detections
 
-        boxes = continued_detections(frames, detections, cfg, cfg.model.head.score_threshold)
+        calibs = {f.frame_id: ds.read_calib(f.frame_id) for f in frames}
+        boxes, added = continued_detections(frames, detections, cfg, calibs)
         for fid, b in boxes.items():
-            write_detections(args.continuation, fid, b, ds.read_calib(fid))
-        added = sum(len(b) - len(detections[f].scores) for f, b in boxes.items())
+            write_detections(args.continuation, fid, b, calibs[fid])
         print(f"wrote {len(boxes)} detection files with {added} continued tracks to {args.continuation}")
     if args.plot:
         from m3det.tracking.plot import plot_trajectories

@@ -35,7 +35,7 @@ from m3det.errors import ConfigError, DataError
 from m3det.io import atomic_write_json
 
 __all__ = ["ABLATIONS_FILE", "Variant", "AblationTable", "load_tables", "figures_from_score", "VariantResult",
-           "AblationReport", "run_ablation", "format_table", "mean_std", "beats", "stage1_tracked_detections"]
+           "AblationReport", "run_ablation", "format_table", "mean_std", "beats", "tracked_detections_dir"]
 
 ABLATIONS_FILE = PRESETS_DIR / "ablations.yaml"
 """The default table definitions."""
@@ -200,22 +200,27 @@ def _score_run(run_dir: Path, cfg: Config, ds, val_ids: list[str]) -> dict:
     return _figures(cfg, gt, read_label_folder(RunDir(run_dir).val_detections, sorted(gt), require_score=True))
 
 
-def stage1_tracked_detections(cfg: Config, ds, frame_ids: list[str], out: Path) -> dict:
-    """``{frame_id: KittiLabels}``: stage 1's validation detections (``OUT/stage1_val_detections``) tracked clip by
-    clip, with the coasting tracks that ``cfg.tracking.continuation`` outputs added
-    (:func:`m3det.tracking.offline.continued_detections`)."""
-    from m3det.evaluation.kitti_format import camera_detections
+def tracked_detections_dir(out: Path, name: str) -> Path:
+    """Where a ``stage1_tracked`` row writes its detection files."""
+    return out / f"{name}_val_detections"
+
+
+def _score_stage1_tracked(name: str, cfg: Config, ds, val_ids: list[str], out: Path) -> dict:
+    """Figures of stage 1's validation detections (``OUT/stage1_val_detections``) tracked clip by clip with the
+    row's ``cfg`` (:func:`m3det.tracking.offline.continued_detections`: the coasting tracks that
+    ``tracking.continuation`` outputs added), written to :func:`tracked_detections_dir` and scored from there."""
+    from m3det.evaluation.kitti_format import read_label_folder, write_detections
     from m3det.tracking.offline import continued_detections, read_detections, run_tracker
 
-    dets = read_detections(out / "stage1_val_detections", ds, frame_ids, cfg)
-    boxes = continued_detections(run_tracker(ds, dets, cfg), dets, cfg, cfg.model.head.score_threshold)
-    return {f: camera_detections(b, ds.read_calib(f)) for f, b in boxes.items()}
-
-
-def _score_stage1_tracked(cfg: Config, ds, val_ids: list[str], out: Path) -> dict:
-    """Figures of :func:`stage1_tracked_detections` on the labelled validation frames."""
     gt = _val_labels(cfg, ds, val_ids)
-    return _figures(cfg, gt, stage1_tracked_detections(cfg, ds, sorted(gt), out))
+    dets = read_detections(out / "stage1_val_detections", ds, sorted(gt), cfg)
+    frames = run_tracker(ds, dets, cfg)
+    calibs = {f.frame_id: ds.read_calib(f.frame_id) for f in frames}
+    boxes, _ = continued_detections(frames, dets, cfg, calibs)
+    folder = tracked_detections_dir(out, name)
+    for fid, b in boxes.items():
+        write_detections(folder, fid, b, calibs[fid])
+    return _figures(cfg, gt, read_label_folder(folder, sorted(gt), require_score=True))
 
 
 def _train_or_resume(cfg: Config, data: Path, run_dir: Path, stage: str, device: str | None, progress: bool,
@@ -377,7 +382,8 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
     if any(v.kind in untrained for v in table.variants):  # first: a bad split fails before any training
         stage1_eval = _evaluate_stage1(cfg1, stage1, ds, val_ids, device, out, progress)
     stage1_figures = {v.name: stage1_eval if v.kind == "stage1" else
-                      _score_stage1_tracked(checkpoint_config(stage1, overrides + list(v.set)), ds, val_ids, out)
+                      _score_stage1_tracked(v.name, checkpoint_config(stage1, overrides + list(v.set)), ds, val_ids,
+                                            out)
                       for v in table.variants if v.kind in untrained}
     planned: dict[str, list[_Run]] = {}
     for v in table.variants:

@@ -106,15 +106,11 @@ def _stage2_table(seeds: int):
 
 def _rescore(det_dir: Path, ds, cfg) -> dict:
     from m3det.evaluation.kitti_format import frame_ids_in, read_label_folder
-
-    fids = frame_ids_in(det_dir)
-    return _score(read_label_folder(det_dir, fids, require_score=True), ds, cfg)
-
-
-def _score(det: dict, ds, cfg) -> dict:
     from m3det.evaluation.scoring import score_labels
 
-    gt = {f: ds.raw_labels(f) for f in det}
+    fids = frame_ids_in(det_dir)
+    det = read_label_folder(det_dir, fids, require_score=True)
+    gt = {f: ds.raw_labels(f) for f in fids}
     return score_labels(gt, det, cfg.evaluation.protocol, cfg.evaluation).result
 
 
@@ -141,9 +137,8 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
     ``jobs``: trained runs at a time (:func:`m3det.engine.ablate.run_ablation`)."""
     from m3det.config import load as load_config
     from m3det.data.registry import open_dataset
-    from m3det.engine.ablate import format_table, load_tables, run_ablation, stage1_tracked_detections
+    from m3det.engine.ablate import format_table, load_tables, run_ablation, tracked_detections_dir
     from m3det.engine.run_dir import RunDir
-    from m3det.evaluation.kitti_format import frame_ids_in
     from m3det.io import atomic_write_json, atomic_write_text
 
     out = Path(out)
@@ -165,12 +160,10 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
                               overrides=sets, seeds=acc.seeds, device=device, progress=progress, jobs=jobs)
         cfg = load_config(acc.tj4d.preset, sets)
         ds = open_dataset(data, cfg, load_images=False)
-        s1_dir = out / "tj4d" / "stage1_val_detections"
         by_name = {r.variant.name: r for r in report.results}
-        tracked_cfg = load_config(acc.tj4d.preset, [*sets, *by_name["stage1_tracked"].variant.set])
-        rows = {"Stage 1": [_rescore(s1_dir, ds, cfg)],
-                "Stage 1 + track continuation": [_score(stage1_tracked_detections(
-                    tracked_cfg, ds, frame_ids_in(s1_dir), out / "tj4d"), ds, cfg)],
+        rows = {"Stage 1": [_rescore(out / "tj4d" / "stage1_val_detections", ds, cfg)],
+                "Stage 1 + track continuation": [_rescore(tracked_detections_dir(out / "tj4d", "stage1_tracked"),
+                                                          ds, cfg)],
                 "Stage 1 + M3": [_rescore(RunDir(Path(d)).val_detections, ds, cfg)
                                  for d in by_name["stage2"].run_dirs]}
         figures["tj4d"] = {"rows": rows, "ablation": report.as_dict()}

@@ -559,6 +559,7 @@ class Stage2Cache:
             for k in IGNORED_DATA_KEYS:
                 d["data"].pop(k, None)
             d["model"].pop("stage2")
+            d["tracking"].pop("continuation")  # output only: the stored records do not depend on it
         for section in ("data", "model", "tracking"):
             diff = _first_difference(mine[section], theirs[section], section)
             if diff is not None:

@@ -126,14 +126,22 @@ def history_cycle(batch_index: torch.Tensor, generator: torch.Generator) -> torc
     return src
 
 
+def history_sources(traj: TrajectoryBatch, generator: torch.Generator) -> torch.Tensor | None:
+    """``[R]`` the trajectory whose history each trajectory reads under control (c) (:func:`history_cycle`), or None
+    when nothing moves (fewer than two trajectories or steps)."""
+    if traj.num_trajectories < 2 or traj.num_steps < 2:
+        return None
+    return history_cycle(traj.batch_index, generator)
+
+
 def shuffle_history(traj: TrajectoryBatch, crops: TrajectoryCrops, generator: torch.Generator
                     ) -> tuple[TrajectoryBatch, TrajectoryCrops]:
     """Control (c), ``model.stage2.control_shuffle_history``: trajectory ``r`` reads the history steps (all but the
-    current step ``n - 1``) of trajectory ``history_cycle(...)[r]`` of the same sample -- positions, masks, slots,
+    current step ``n - 1``) of trajectory ``history_sources(...)[r]`` of the same sample -- positions, masks, slots,
     time offsets, step scores and crops -- and keeps its own current step, current box, cell, score and id."""
-    if traj.num_trajectories < 2 or traj.num_steps < 2:
+    src = history_sources(traj, generator)
+    if src is None:
         return traj, crops
-    src = history_cycle(traj.batch_index, generator)
 
     def mix(x: torch.Tensor | None) -> torch.Tensor | None:
         if x is None:

@@ -44,7 +44,7 @@ from m3det.geometry.bev import fg_grid
 from m3det.models.anchor_head import HeadPredictions
 from m3det.models.baseline import build_detector
 from m3det.models.m3.second_stage import SecondStage
-from m3det.structures import Batch, BaselineOutput, Boxes3D, Detections, Frame
+from m3det.structures import Batch, BaselineOutput, Boxes3D, Detections, Frame, TrajectoryBatch
 from m3det.tracking.assemble import assemble_trajectories
 from m3det.tracking.ego_motion import WorldFrame
 from m3det.tracking.memory_bank import BankFrame, MemoryBank
@@ -296,19 +296,26 @@ class M3Detector(nn.Module):
             dets = self.stage2.detect(pred) if pred is not None else self.stage2.detect_cells(output.global_bev, cells)
         if self.cfg.tracking.continuation.enabled:
             with t("track continuation"):
-                dets = self._continue_tracks(dets, st.tracker.output, frame.frame_id)
+                dets = self._continue_tracks(dets, st.tracker.output, traj, frame.frame_id)
         return dets, batch, output
 
-    def _continue_tracks(self, dets: Detections, out: TrackerFrameOutput, frame_id: str) -> Detections:
+    def _continue_tracks(self, dets: Detections, out: TrackerFrameOutput, traj: TrajectoryBatch, frame_id: str
+                         ) -> Detections:
         """``dets`` and the coasting tracks' predictions that ``tracking.continuation`` outputs beside them, down to
-        the same score threshold. Control (c) judges each track by another track's past, as its stage 2 reads
-        another track's history steps."""
+        the same score threshold. Control (c) judges each track by the past of the track whose history its stage 2
+        read (:func:`~m3det.engine.stage2_data.history_sources` of this frame; a track outside the trajectories, or
+        a frame where nothing moved, keeps its own)."""
         history_of = None
-        if self.cfg.model.stage2.control_shuffle_history and len(out.track_ids) > 1:
-            from m3det.engine.stage2_data import history_cycle, shuffle_generator
+        if self.cfg.model.stage2.control_shuffle_history:
+            from m3det.engine.stage2_data import history_sources, shuffle_generator
 
-            gen = shuffle_generator(self.cfg.training.seed, frame_id, "continuation")
-            history_of = history_cycle(torch.zeros(len(out.track_ids), dtype=torch.int64), gen).numpy()
+            src = history_sources(traj, shuffle_generator(self.cfg.training.seed, frame_id))
+            if src is not None:
+                row = {int(t): i for i, t in enumerate(out.track_ids)}
+                history_of = np.arange(len(out.track_ids))
+                ids = traj.track_id.cpu().numpy()
+                for r, s in enumerate(src.cpu().numpy()):
+                    history_of[row[int(ids[r])]] = row[int(ids[s])]
         c = continuation(out, dets.boxes.detach().cpu().numpy(), dets.labels.cpu().numpy(),
                          self.cfg.tracking.continuation, history_of)
         dev = dets.boxes.device
@@ -328,9 +335,10 @@ class M3Detector(nn.Module):
 
     def step(self, frame: Frame) -> Detections:
         """Detect one frame online from it and the memory bank: stage 2's decoded detections in the frame's radar
-        frame, down to ``model.head.score_threshold`` (the evaluated set; stage 1's detections, which the tracker
-        reads, go down to ``model.head.tracker_score_threshold``). Frames of a clip must come in time order;
-        another clip or a time gap resets the stream."""
+        frame (with ``tracking.continuation``, then the continued tracks' boxes), down to
+        ``model.head.score_threshold`` (the evaluated set; stage 1's detections, which the tracker reads, go down to
+        ``model.head.tracker_score_threshold``). Frames of a clip must come in time order; another clip or a time
+        gap resets the stream."""
         was_training = self.training
         self.eval()
         try:

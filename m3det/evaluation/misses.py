@@ -18,7 +18,9 @@ reports what a trajectory-level head could do with the tracks that coast through
 prediction, no detection matched): how many of the base set's misses such a track holds (its centre within
 ``evaluation.misses_track_distance`` of the object), and, by the track's matched-frame count and mean matched
 score, how many coasting track-frames lie on a labelled object at all (their precision). ``--set
-tracking.max_age=N`` looks further than the preset's coasting limit.
+tracking.max_age=N`` looks further than the preset's coasting limit. The tracker reads every box of the base files
+(its own ``tracking.score_threshold`` and births apply, not ``--score``); only coasting tracks inside the F_G grid and
+within ``evaluation.misses_max_range`` count, as the objects do.
 """
 
 from __future__ import annotations
@@ -167,9 +169,11 @@ class CoastingTrack:
     mean_score: float
 
 
-def coasting_tracks(frames, camera_from_radar: Mapping[str, np.ndarray], classes: Sequence[str]
+def coasting_tracks(frames, camera_from_radar: Mapping[str, np.ndarray], classes: Sequence[str], max_range: float
                     ) -> list[CoastingTrack]:
-    """The coasting tracks of the tracker's output ``frames`` (:func:`m3det.tracking.offline.run_tracker`).
+    """The coasting tracks of the tracker's output ``frames`` (:func:`m3det.tracking.offline.run_tracker`) that
+    could lie on a counted object: centre inside the F_G grid and within ``max_range`` of the camera (the
+    object-frames' own range cut).
 
     Args:
         camera_from_radar: ``{frame_id: T_camera_radar [4, 4]}``, to put each track's centre in the camera frame
@@ -181,13 +185,14 @@ def coasting_tracks(frames, camera_from_radar: Mapping[str, np.ndarray], classes
     out = []
     for ft in frames:
         o = ft.output
-        rows = np.flatnonzero(~o.matched)
+        rows = np.flatnonzero(~o.matched & o.bev_in_grid)
         if not len(rows):
             continue
         loc, _, _ = radar_to_camera_boxes(o.boxes_ego[rows], camera_from_radar[ft.frame_id])
         for k, r in enumerate(rows):
-            out.append(CoastingTrack(ft.frame_id, str(classes[int(o.labels[r])]), float(loc[k, 0]), float(loc[k, 2]),
-                                     int(o.misses[r]), int(o.hits[r]), float(o.track_scores[r])))
+            if math.hypot(loc[k, 0], loc[k, 2]) <= max_range:
+                out.append(CoastingTrack(ft.frame_id, str(classes[int(o.labels[r])]), float(loc[k, 0]),
+                                         float(loc[k, 2]), int(o.misses[r]), int(o.hits[r]), float(o.track_scores[r])))
     return out
 
 
@@ -327,7 +332,7 @@ def run(args: argparse.Namespace) -> int:
 
         frames = run_tracker(ds, read_detections(sets[0][1], ds, fids, cfg), cfg)
         tracks = coasting_tracks(frames, {ft.frame_id: ds.read_calib(ft.frame_id).T_camera_radar for ft in frames},
-                                 cfg.data.classes)
+                                 cfg.data.classes, ev.misses_max_range)
         coasting = count_coasting(objects, flags[base_name], tracks, ev.misses_track_distance, ev.misses_track_hits,
                                   ev.misses_track_scores)
         print(f"\ncoasting tracks of {base_name} (tracking.max_age {cfg.tracking.max_age}, birth score >= "

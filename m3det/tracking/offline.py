@@ -180,19 +180,28 @@ def _bev_only(boxes: Boxes3D) -> Boxes3D:
 
 
 def continued_detections(frames: list[FrameTracks], detections: Mapping[str, TrackerDetections], cfg,
-                         score_threshold: float) -> dict[str, Boxes3D]:
-    """``{frame_id: Boxes3D}`` radar-frame boxes: each tracked frame's detections and the coasting tracks that
-    ``cfg.tracking.continuation`` outputs beside them (:func:`m3det.tracking.continuation.continuation`) scoring at
-    least ``score_threshold``, the tracker-only counterpart of the stream's continuation."""
+                         calibs: Mapping) -> tuple[dict[str, Boxes3D], int]:
+    """``({frame_id: Boxes3D}, continued)``: each tracked frame's radar-frame detections and, with
+    ``cfg.tracking.continuation.enabled``, the coasting tracks it outputs beside them
+    (:func:`m3det.tracking.continuation.continuation`) scoring at least ``model.head.score_threshold``, through the
+    protocol's output filter (``calibs``: ``{frame_id: Calibration}``) as every detection writer does; ``continued``
+    counts the continued boxes kept. The tracker-only counterpart of the stream's continuation."""
+    from m3det.evaluation.filters import detection_mask
     from m3det.tracking.continuation import continuation
 
     classes = np.asarray(cfg.data.classes, dtype=object)
-    out = {}
+    out, continued = {}, 0
     for ft in frames:
         det = detections[ft.frame_id]
-        c = continuation(ft.output, det.boxes, det.labels, cfg.tracking.continuation)
-        keep = c.scores >= score_threshold
-        out[ft.frame_id] = Boxes3D(np.concatenate([det.boxes, c.boxes[keep]]),
-                                   classes[np.concatenate([det.labels, c.labels[keep]])],
-                                   scores=np.concatenate([det.scores, c.scores[keep]]))
-    return out
+        boxes, labels, scores = det.boxes, det.labels, det.scores
+        if cfg.tracking.continuation.enabled:
+            c = continuation(ft.output, det.boxes, det.labels, cfg.tracking.continuation)
+            keep = c.scores >= cfg.model.head.score_threshold
+            boxes = np.concatenate([boxes, c.boxes[keep]])
+            labels = np.concatenate([labels, c.labels[keep]])
+            scores = np.concatenate([scores, c.scores[keep]])
+        b = Boxes3D(boxes, classes[labels], scores=scores)
+        mask = detection_mask(b, calibs[ft.frame_id], cfg.data, cfg.evaluation)
+        continued += int(mask[len(det.scores):].sum())
+        out[ft.frame_id] = b.select(mask)
+    return out, continued

@@ -209,10 +209,13 @@ def test_parallel_runs_raise_the_first_failure(tmp_path_factory, tmp_path):
     assert str(empty) in str(err.value) and err.value.path is not None
 
 
-def test_stage1_tracked_scores_stage1_files_with_the_continued_tracks(dropped_car, tmp_path, monkeypatch):
-    """The labels as stage 1's files, one car removed in one frame: the row scores exactly the boxes that
-    ``m3det track --continuation`` writes for those files (the continued car among them)."""
+@pytest.mark.parametrize("enabled", [True, False])
+def test_stage1_tracked_scores_stage1_files_with_the_continued_tracks(dropped_car, tmp_path, monkeypatch, enabled):
+    """The labels as stage 1's files, one car removed in one frame: the row writes and scores exactly what
+    ``m3det track --continuation`` writes for those files (the continued car among them); with continuation off,
+    the input boxes alone."""
     import shutil
+    from collections import Counter
 
     import numpy as np
 
@@ -223,25 +226,34 @@ def test_stage1_tracked_scores_stage1_files_with_the_continued_tracks(dropped_ca
 
     data, det, _, _ = dropped_car
     shutil.copytree(det, tmp_path / "stage1_val_detections")
-    sets = ["training.val_split=train", "tracking.continuation.enabled=true"]
-    cfg = load_config("synthetic", sets)
+    cfg = load_config("synthetic", ["training.val_split=train", f"tracking.continuation.enabled={enabled}"])
     ds = open_dataset(data, cfg, load_images=False)
     ids = ds.frame_ids("train")
     scored = {}
     monkeypatch.setattr(ablate, "_figures", lambda cfg, gt, det: scored.update(det) or {"eaa": {}})
-    ablate._score_stage1_tracked(cfg, ds, ids, tmp_path)
-    assert main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic",
-                 "--continuation", str(tmp_path / "cont"), *[a for s in sets for a in ("--set", s)]]) == 0
+    ablate._score_stage1_tracked("tracked", cfg, ds, ids, tmp_path)
+    assert sorted(p.stem for p in ablate.tracked_detections_dir(tmp_path, "tracked").glob("*.txt")) == sorted(ids)
+    assert main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic", "--set",
+                 "training.val_split=train", "--continuation", str(tmp_path / "cont")]) == 0
     files = read_label_folder(tmp_path / "cont", ids, require_score=True)
+    inputs = read_label_folder(det, ids, require_score=True)
     assert sorted(scored) == sorted(files) == sorted(ids)
     continued = 0
     for f in ids:
-        a, b = scored[f], files[f]
-        assert a.names.tolist() == b.names.tolist(), f
-        np.testing.assert_allclose(a.loc, b.loc, atol=1e-3)
-        np.testing.assert_allclose(a.score, b.score, atol=1e-4)
-        continued += int((a.score < 1).sum())
-    assert continued >= 1  # the labels score 1; a continued track scores its mean (1) * 0.5
+        a = scored[f]
+        continued += int((a.score < 1).sum())  # the labels score 1; a continued track scores its mean (1) * 0.5
+        if enabled:
+            b = files[f]
+            assert a.names.tolist() == b.names.tolist(), f
+            np.testing.assert_allclose(a.loc, b.loc, atol=1e-3)
+            np.testing.assert_allclose(a.score, b.score, atol=1e-4)
+        else:  # input boxes of the configured classes only (those the protocol's output filter keeps)
+            def rows(lab):
+                return Counter((str(n), round(float(x), 2), round(float(z), 2)) for n, (x, _, z) in
+                               zip(lab.names, lab.loc))
+
+            assert not rows(a) - rows(inputs[f]) and len(a.names) > 0, f
+    assert (continued >= 1) if enabled else (continued == 0)
 
 
 def test_tracker_only_rows_train_nothing_and_track_with_their_own_settings(tmp_path_factory, tmp_path, monkeypatch):
@@ -257,16 +269,17 @@ def test_tracker_only_rows_train_nothing_and_track_with_their_own_settings(tmp_p
     seen = []
     real = ablate._score_stage1_tracked
 
-    def spy(cfg, ds, val_ids, out):
-        seen.append((cfg.tracking.continuation.enabled, cfg.tracking.continuation.min_hits, cfg.training.num_threads))
+    def spy(name, cfg, ds, val_ids, out):
+        seen.append((name, cfg.tracking.continuation.enabled, cfg.tracking.continuation.min_hits,
+                     cfg.training.num_threads))
         assert (out / "stage1_val_detections").is_dir()  # stage 1 was scored first, its files are there
-        return real(cfg, ds, val_ids, out)
+        return real(name, cfg, ds, val_ids, out)
 
     monkeypatch.setattr(ablate, "_score_stage1_tracked", spy)
     over = ["training.num_threads=1", "training.eval_batch_size=1", "tracking.continuation.enabled=true"]
     report = run_ablation("t", table, world.data, tmp_path / "abl", stage1=world.stage1, overrides=over,
                           progress=False)
-    assert seen == [(False, 3, 1), (True, 2, 1)]
+    assert seen == [("off", False, 3, 1), ("on", True, 2, 1)]
     assert [r.variant.name for r in report.results] == ["stage1", "off", "on"]
     assert all(len(r.figures) == 1 for r in report.results)
     assert not (tmp_path / "abl" / "runs").exists()  # nothing trained

@@ -343,7 +343,7 @@ def test_track_continuation_appends_the_coasting_tracks_it_picks(world, control_
     """``tracking.continuation``: each streamed frame holds stage 2's detections as without it, then the coasting
     tracks that :func:`continuation` picks from the frame's tracker output above the output threshold; under
     control (c) each track judged by the past of the track the frame's seeded cycle gives it."""
-    from m3det.engine.stage2_data import history_cycle, shuffle_generator
+    from m3det.engine.stage2_data import history_sources, shuffle_generator
     from m3det.tracking.continuation import continuation
 
     extra = ["model.stage2.control_shuffle_history=true"] if control_c else []
@@ -353,7 +353,7 @@ def test_track_continuation_appends_the_coasting_tracks_it_picks(world, control_
     on, cfg = restore_stage2(world, *extra, *cont)
     ds = open_dataset(world.data, cfg, load_images=True)
     thr = cfg.model.head.score_threshold
-    added = 0
+    added = moved = 0
     for model in (off, on):
         model.eval()
         model.reset()
@@ -365,9 +365,15 @@ def test_track_continuation_appends_the_coasting_tracks_it_picks(world, control_
         assert torch.equal(d_on.boxes[:n], d_off.boxes) and torch.equal(d_on.scores[:n], d_off.scores)
         out = on.clip_tracker.output
         history_of = None
-        if control_c and len(out.track_ids) > 1:
-            gen = shuffle_generator(cfg.training.seed, fid, "continuation")
-            history_of = history_cycle(torch.zeros(len(out.track_ids), dtype=torch.int64), gen).numpy()
+        if control_c:  # the partner whose history stage 2 read: the same cycle over the frame's trajectories
+            traj = assemble_trajectories(on.bank, cfg.tracking, cfg.model.stage2.num_frames)
+            src = history_sources(traj, shuffle_generator(cfg.training.seed, fid))
+            if src is not None:
+                ids = out.track_ids.tolist()
+                history_of = np.arange(len(ids))
+                for r, k in enumerate(src.tolist()):
+                    history_of[ids.index(int(traj.track_id[r]))] = ids.index(int(traj.track_id[k]))
+                moved += int((history_of != np.arange(len(ids))).any())
         want = continuation(out, d_off.boxes.numpy(), d_off.labels.numpy(), cfg.tracking.continuation, history_of)
         keep = want.scores >= thr
         np.testing.assert_allclose(d_on.boxes[n:].numpy(), want.boxes[keep], rtol=1e-6, atol=1e-5)
@@ -375,3 +381,4 @@ def test_track_continuation_appends_the_coasting_tracks_it_picks(world, control_
         assert d_on.labels[n:].tolist() == want.labels[keep].tolist()
         added += int(keep.sum())
     assert added > 0  # some coasting track was continued, so the comparison above is not vacuous
+    assert moved > 0 or not control_c

@@ -70,3 +70,17 @@ def test_history_of_judges_each_track_by_another_tracks_past():
     assert own.rows.tolist() == [strong] and own.scores[0] == pytest.approx(0.8 * 0.5)
     swapped = continuation(out, np.zeros((0, 7)), np.zeros(0), CONT, history_of=np.array([1, 0]))
     assert swapped.rows.tolist() == [1 - strong] and swapped.scores[0] == pytest.approx(0.8 * 0.5)
+
+
+def test_a_frame_without_tracks_and_a_track_coasting_out_of_the_grid_give_nothing():
+    empty = Tracker(TrackingConfig(), GRID).step(TrackerDetections.empty(), 0.0)
+    assert len(continuation(empty, np.zeros((0, 7)), np.zeros(0), CONT)) == 0
+    # a car leaving the grid (x up to 51.2 m) at 20 m/s: its prediction coasts out of it
+    out, x = coasting_car(scores=(0.6, 0.6, 0.6, 0.6, 0.6), misses=1, speed=20.0)
+    assert len(continuation(out, np.zeros((0, 7)), np.zeros(0), CONT)) == 1  # at x = 20 m: inside
+    tr = Tracker(TrackingConfig(max_age=4, birth_score_threshold=0.1), GRID)
+    for k in range(4):
+        tr.step(dets([car(45.0 + 2.0 * k)], scores=np.array([0.6])), 0.1 * k)  # 20 m/s, last seen at x = 51
+    out = tr.step(TrackerDetections.empty(), 0.4)
+    assert not out.matched[0] and not out.bev_in_grid[0]
+    assert len(continuation(out, np.zeros((0, 7)), np.zeros(0), CONT)) == 0

@@ -120,28 +120,34 @@ def test_track_scores_against_track_ids(tj4d_root, tmp_path):
 
 
 def test_continuation_adds_the_dropped_car_back_and_keeps_the_input(dropped_car, tmp_path, capsys):
-    """Labels as detections (score 1) with one car removed in one frame: the continued files hold every input box of
-    the configured classes, and in that frame the car's prediction, scored 1 * 0.5 (its mean, one coasted frame)."""
+    """Labels as detections (score 1) with one car removed in one frame: the continued files hold input boxes only
+    (those the protocol's output filter keeps) plus continued tracks, among them, in that frame, the car's
+    prediction scored 1 * 0.5 (its mean, one coasted frame). ``--continuation`` turns continuation on."""
+    from collections import Counter
+
     from m3det.evaluation.kitti_format import read_label_file
 
+    def rows(lab, m=slice(None)):
+        return Counter((str(n), round(float(x), 2), round(float(z), 2)) for n, (x, _, z) in
+                       zip(lab.names[m], lab.loc[m]))
+
     data, det, fid, dropped = dropped_car
-    classes = {"Car", "Pedestrian", "Cyclist"}
     out = tmp_path / "cont"
     before = {p.name: p.read_text() for p in det.glob("*.txt")}
-    assert main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic", "--continuation",
-                 str(out), "--set", "tracking.continuation.enabled=true"]) == 0
+    assert main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic", "--set",
+                 "tracking.continuation.enabled=false", "--continuation", str(out)]) == 0
     assert {p.name: p.read_text() for p in det.glob("*.txt")} == before  # the input is untouched
-    continued = 0
+    continued = kept = 0
     for p in sorted(det.glob("*.txt")):
-        n_in = sum(str(n) in classes for n in read_label_file(p, require_score=True).names)
         got = read_label_file(out / p.name, require_score=True)
-        assert int((got.score == 1).sum()) == n_in, p.name  # every input box, as it was
-        new = got.score < 1
-        continued += int(new.sum())
+        old = got.score == 1
+        assert not rows(got, old) - rows(read_label_file(p, require_score=True)), p.name  # input boxes, as they were
+        kept += int(old.sum())
+        continued += int((~old).sum())
         if p.stem == fid:  # the dropped car is among this frame's continued boxes, at score 0.5
             f = dropped.split()
             d = np.hypot(got.loc[:, 0] - float(f[11]), got.loc[:, 2] - float(f[13]))
-            assert np.any(new & (d < 1.0) & (got.names == "Car") & np.isclose(got.score, 0.5))
-    assert continued >= 1 and f"with {continued} continued tracks" in capsys.readouterr().out
+            assert np.any(~old & (d < 1.0) & (got.names == "Car") & np.isclose(got.score, 0.5))
+    assert kept > 0 and continued >= 1 and f"with {continued} continued tracks" in capsys.readouterr().out
     rc = main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic", "--continuation", str(det)])
     assert rc == 2 and "overwrite the input" in capsys.readouterr().err
