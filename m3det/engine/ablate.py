@@ -201,8 +201,8 @@ def _score_run(run_dir: Path, cfg: Config, ds, val_ids: list[str]) -> dict:
 
 
 def tracked_detections_dir(out: Path, name: str) -> Path:
-    """Where a ``stage1_tracked`` row writes its detection files."""
-    return out / f"{name}_val_detections"
+    """Where a ``stage1_tracked`` row writes its detection files (apart from stage 1's, whatever the row's name)."""
+    return out / "tracked" / name
 
 
 def _score_stage1_tracked(name: str, cfg: Config, ds, val_ids: list[str], out: Path) -> dict:

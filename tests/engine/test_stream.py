@@ -353,7 +353,7 @@ def test_track_continuation_appends_the_coasting_tracks_it_picks(world, control_
     on, cfg = restore_stage2(world, *extra, *cont)
     ds = open_dataset(world.data, cfg, load_images=True)
     thr = cfg.model.head.score_threshold
-    added = moved = 0
+    added = moved = judged_apart = 0
     for model in (off, on):
         model.eval()
         model.reset()
@@ -376,9 +376,11 @@ def test_track_continuation_appends_the_coasting_tracks_it_picks(world, control_
                 moved += int((history_of != np.arange(len(ids))).any())
         want = continuation(out, d_off.boxes.numpy(), d_off.labels.numpy(), cfg.tracking.continuation, history_of)
         keep = want.scores >= thr
+        own = continuation(out, d_off.boxes.numpy(), d_off.labels.numpy(), cfg.tracking.continuation)
+        judged_apart += int(own.rows.tolist() != want.rows.tolist() or not np.allclose(own.scores, want.scores))
         np.testing.assert_allclose(d_on.boxes[n:].numpy(), want.boxes[keep], rtol=1e-6, atol=1e-5)
         np.testing.assert_allclose(d_on.scores[n:].numpy(), want.scores[keep], rtol=1e-6)
         assert d_on.labels[n:].tolist() == want.labels[keep].tolist()
         added += int(keep.sum())
     assert added > 0  # some coasting track was continued, so the comparison above is not vacuous
-    assert moved > 0 or not control_c
+    assert (moved > 0 and judged_apart > 0) if control_c else judged_apart == 0  # (c): another track's past

@@ -122,3 +122,21 @@ def test_a_dropped_detection_is_held_by_its_coasting_track(dropped_car, tmp_path
     first = res["rows"][0]
     assert (first["min_hits"], first["min_score"], first["misses_held"]) == (1, 0.0, 1)
     assert "base misses held by a coasting track: 1 of 1" in capsys.readouterr().out
+
+
+def test_coasting_tracks_outside_the_grid_or_beyond_the_range_do_not_count():
+    """``coasting_tracks``: a coasting prediction counts only inside the F_G grid and within the objects' range."""
+    from types import SimpleNamespace
+
+    from m3det.evaluation.misses import coasting_tracks
+
+    # radar frame = camera frame rotated (x forward -> camera z); three coasting tracks and a matched one
+    T = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+    boxes = np.array([[20.0, 0, 0, 4, 2, 1.5, 0], [45.0, 30, 0, 4, 2, 1.5, 0], [60.0, 0, 0, 4, 2, 1.5, 0],
+                      [10.0, 0, 0, 4, 2, 1.5, 0]])
+    out = SimpleNamespace(matched=np.array([False, False, False, True]),
+                          bev_in_grid=np.array([True, False, True, True]), boxes_ego=boxes,
+                          labels=np.zeros(4, int), misses=np.array([1, 1, 1, 0]), hits=np.array([3, 3, 3, 3]),
+                          track_scores=np.full(4, 0.5))
+    got = coasting_tracks([SimpleNamespace(frame_id="f", output=out)], {"f": T}, ["Car"], max_range=50.0)
+    assert len(got) == 1 and got[0].z == pytest.approx(20.0) and got[0].x == pytest.approx(0.0)  # 60 m: too far

@@ -84,3 +84,26 @@ def test_a_frame_without_tracks_and_a_track_coasting_out_of_the_grid_give_nothin
     out = tr.step(TrackerDetections.empty(), 0.4)
     assert not out.matched[0] and not out.bev_in_grid[0]
     assert len(continuation(out, np.zeros((0, 7)), np.zeros(0), CONT)) == 0
+
+
+def test_offline_continuation_keeps_only_what_the_output_filter_keeps(dropped_car):
+    """``continued_detections``: a coasting car ahead is continued; one beside the ego (inside the grid, outside the
+    camera's field of view) is not, and neither is counted; with continuation off nothing is added."""
+    from m3det.config import load
+    from m3det.data.registry import open_dataset
+    from m3det.tracking.offline import FrameTracks, continued_detections
+
+    data, _, fid, _ = dropped_car
+    cfg = load("synthetic", ["tracking.birth_score_threshold=0.1"])
+    calib = open_dataset(data, cfg, load_images=False).read_calib(fid)
+    tr = Tracker(cfg.tracking, GRID)
+    for k in range(3):  # a car 15 m ahead and one 5 m ahead, 20 m to the left (76 degrees off the camera's axis)
+        tr.step(dets([car(15.0, 0.0), car(5.0, 20.0)], scores=np.array([0.6, 0.6])), 0.1 * k)
+    out = tr.step(TrackerDetections.empty(), 0.3)
+    assert (~out.matched & out.bev_in_grid).sum() == 2  # both coast inside the grid
+    frames, detections = [FrameTracks("c", fid, out)], {fid: TrackerDetections.empty()}
+    boxes, continued = continued_detections(frames, detections, cfg, {fid: calib})
+    assert continued == 1 and len(boxes[fid]) == 1 and abs(boxes[fid].boxes[0, 1]) < 1.0  # the one ahead
+    cfg.tracking.continuation.enabled = False
+    boxes, continued = continued_detections(frames, detections, cfg, {fid: calib})
+    assert continued == 0 and len(boxes[fid]) == 0
