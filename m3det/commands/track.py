@@ -78,14 +78,10 @@ def run(args: argparse.Namespace) -> int:
         for name, m in metrics.items():
             print(f"{name:<12} {_fmt(m['MOTA'])} {_fmt(m['IDF1'])} {m['id_switches']:5d} {m['num_objects']:6d}")
     if args.continuation:
-        from m3det.evaluation.kitti_format import write_detections
-        from m3det.tracking.offline import continued_detections
+        from m3det.tracking.offline import write_continued_detections
 
-        calibs = {f.frame_id: ds.read_calib(f.frame_id) for f in frames}
-        boxes, added = continued_detections(frames, detections, cfg, calibs)
-        for fid, b in boxes.items():
-            write_detections(args.continuation, fid, b, calibs[fid])
-        print(f"wrote {len(boxes)} detection files with {added} continued tracks to {args.continuation}")
+        added = write_continued_detections(ds, frames, detections, cfg, args.continuation)
+        print(f"wrote {len(frames)} detection files with {added} continued tracks to {args.continuation}")
     if args.plot:
         from m3det.tracking.plot import plot_trajectories
 

@@ -209,17 +209,13 @@ def _score_stage1_tracked(name: str, cfg: Config, ds, val_ids: list[str], out: P
     """Figures of stage 1's validation detections (``OUT/stage1_val_detections``) tracked clip by clip with the
     row's ``cfg`` (:func:`m3det.tracking.offline.continued_detections`: the coasting tracks that
     ``tracking.continuation`` outputs added), written to :func:`tracked_detections_dir` and scored from there."""
-    from m3det.evaluation.kitti_format import read_label_folder, write_detections
-    from m3det.tracking.offline import continued_detections, read_detections, run_tracker
+    from m3det.evaluation.kitti_format import read_label_folder
+    from m3det.tracking.offline import read_detections, run_tracker, write_continued_detections
 
     gt = _val_labels(cfg, ds, val_ids)
     dets = read_detections(out / "stage1_val_detections", ds, sorted(gt), cfg)
-    frames = run_tracker(ds, dets, cfg)
-    calibs = {f.frame_id: ds.read_calib(f.frame_id) for f in frames}
-    boxes, _ = continued_detections(frames, dets, cfg, calibs)
     folder = tracked_detections_dir(out, name)
-    for fid, b in boxes.items():
-        write_detections(folder, fid, b, calibs[fid])
+    write_continued_detections(ds, run_tracker(ds, dets, cfg), dets, cfg, folder)
     return _figures(cfg, gt, read_label_folder(folder, sorted(gt), require_score=True))
 
 

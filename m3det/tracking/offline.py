@@ -23,7 +23,7 @@ from m3det.tracking.ego_motion import WorldFrame
 from m3det.tracking.tracker import Tracker, TrackerDetections, TrackerFrameOutput
 
 __all__ = ["FrameTracks", "map_class_names", "read_detections", "read_gt_tracks", "run_tracker",
-           "tracks_to_json", "evaluate_tracks", "continued_detections"]
+           "tracks_to_json", "evaluate_tracks", "continued_detections", "write_continued_detections"]
 
 
 @dataclass
@@ -205,3 +205,16 @@ def continued_detections(frames: list[FrameTracks], detections: Mapping[str, Tra
         continued += int(mask[len(det.scores):].sum())
         out[ft.frame_id] = b.select(mask)
     return out, continued
+
+
+def write_continued_detections(ds, frames: list[FrameTracks], detections: Mapping[str, TrackerDetections], cfg,
+                               folder: str | Path) -> int:
+    """Write :func:`continued_detections` of ``frames`` as ``folder/<frame_id>.txt`` (camera-frame KITTI lines, the
+    calibration of each frame read from ``ds``); returns the number of continued boxes written."""
+    from m3det.evaluation.kitti_format import write_detections
+
+    calibs = {ft.frame_id: ds.read_calib(ft.frame_id) for ft in frames}
+    boxes, continued = continued_detections(frames, detections, cfg, calibs)
+    for fid, b in boxes.items():
+        write_detections(folder, fid, b, calibs[fid])
+    return continued
