@@ -31,6 +31,7 @@ tj4d:
     - model.stage2.fusion_scope=tracks     #   reading stage 1 from 0.1, 30 % black training images
     - model.head.tracker_score_threshold=0.1
     - cache.camera_dropout=0.3
+    - cache.full_maps=true             # as the synthetic preset: stage 2 trains without a stage-1 forward a sample
     - data.image_size=[320, 200]
     - model.radar.pillar_size=[0.32, 0.32]
     - model.radar.max_points_per_pillar=8
