@@ -20,6 +20,24 @@ def test_shipped_benchmark_runs_validate():
     assert (cfg.training.epochs, cfg.training.val_every, cfg.training.stage2_epochs) == (12, 6, 6)
 
 
+def test_tj4d_part_runs_the_vod_parts_stage2_recipe():
+    """The TJ4D layout's own preset keeps the library defaults (births 0.3, max_age 2, fusion over the whole map);
+    the benchmark's TJ4D part restates the VoD part's stage-2 recipe instead, so the two layouts compare."""
+    acc = load_accuracy_config(None)
+    vod = load_config(acc.vod.preset, acc.vod.overrides)
+    tj4d = load_config(acc.tj4d.preset, acc.tj4d.overrides)
+    plain = load_config(acc.tj4d.preset)
+
+    def recipe(c):
+        return (c.tracking.birth_score_threshold, c.tracking.max_age, c.tracking.continuation.enabled,
+                c.model.stage2.fusion_scope, c.model.head.tracker_score_threshold, c.cache.camera_dropout,
+                c.cache.full_maps, c.training.stage2_epochs, c.model.stage2.num_frames)
+
+    assert recipe(tj4d) == recipe(vod)
+    assert recipe(plain) != recipe(vod)  # the overrides are what carries the recipe
+    assert tj4d.data.classes == ["Car", "Pedestrian", "Cyclist", "Truck"] and tj4d.evaluation.protocol == "tj4d"
+
+
 def test_bad_override_is_refused_at_load():
     with pytest.raises(ConfigError, match=r"vod\.overrides with model\.detector=camera_radar: .*tracking\.max_age"):
         load_accuracy_config(None, ["vod.overrides=[tracking.max_age=-1]"])
