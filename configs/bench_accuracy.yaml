@@ -26,12 +26,12 @@ tj4d:
     - training.num_threads=1
     - training.val_split=test          # the synthetic TJ4D layout holds its clips out as `test`, like TJ4DRadSet
     - tracking.birth_score_threshold=0.1   # the VoD part's stage-2 recipe, the synthetic preset's values (tj4d.yaml
-    - tracking.max_age=4                   #   keeps the library defaults, not tuned on any data): births at 0.1, 4
+    - tracking.max_age=4                   #   keeps the library defaults, not tuned on TJ4D data): births at 0.1, 4
     - tracking.continuation.enabled=true   #   coasting frames, continuation, fusion near the tracks, the tracker
     - model.stage2.fusion_scope=tracks     #   reading stage 1 from 0.1, 30 % black training images
     - model.head.tracker_score_threshold=0.1
     - cache.camera_dropout=0.3
-    - cache.full_maps=true             # as the synthetic preset: stage 2 trains without a stage-1 forward a sample
+    - cache.full_maps=true             # as the synthetic preset: stage 2 trains without a stage-1 forward per sample
     - data.image_size=[320, 200]
     - model.radar.pillar_size=[0.32, 0.32]
     - model.radar.max_points_per_pillar=8

@@ -34,7 +34,10 @@ def test_tj4d_part_runs_the_vod_parts_stage2_recipe():
                 c.cache.full_maps, c.training.stage2_epochs, c.model.stage2.num_frames)
 
     assert recipe(tj4d) == recipe(vod)
-    assert recipe(plain) != recipe(vod)  # the overrides are what carries the recipe
+    # the plain preset's values: every one of them differs, so the overrides carry each key of the recipe
+    # (num_frames aside, which both presets set to 5)
+    assert recipe(plain) == (0.3, 2, False, "map", 0.05, 0.0, False, 18, 5)
+    assert all(p != v for p, v in zip(recipe(plain)[:-1], recipe(vod)[:-1]))
     assert tj4d.data.classes == ["Car", "Pedestrian", "Cyclist", "Truck"] and tj4d.evaluation.protocol == "tj4d"
 
 
