@@ -3,21 +3,26 @@
 # trained on, (b) n = 1, (c) shuffled history, stage 2) over `seeds` seeds, mean +- std. TJ4D layout: stage 1 and
 # stage 2 on synthetic TJ4DRadSet-layout data, scored with the TJ4D protocol (the paper's Table III layout).
 seeds: 5
+# both layouts' stage-2 recipe (docs/BENCHMARKS.md "Stage 2 vs stage 1"): the synthetic preset's own values, restated
+# so that the benchmark keeps its recipe if the preset changes, and so that the TJ4D part runs it too (tj4d.yaml
+# keeps the library defaults, not tuned on TJ4D data); applied before each layout's `overrides`
+stage2_recipe:
+  - training.stage2_epochs=6         # stage 2 and control (a): the preset's 6 epochs
+  - tracking.birth_score_threshold=0.1
+  - tracking.max_age=4               # a coasting track reaches stage 2 for 4 missed frames (the bank's n - 1)
+  - tracking.continuation.enabled=true
+  - model.stage2.fusion_scope=tracks
+  - model.head.tracker_score_threshold=0.1
+  - cache.camera_dropout=0.3         # 30 % black stage-2 training images
+  - cache.full_maps=true             # stage 2 trains without a stage-1 forward per sample
 vod:
   preset: synthetic
   synth: {clips: 12, frames: 80}
   detectors: [camera_radar, radar_only]
-  overrides:                         # the recipe of docs/BENCHMARKS.md "Stage 2 vs stage 1", session 8
+  overrides:
     - training.num_threads=1
     - training.epochs=12               # stage 1: the preset's 12 epochs, as the tables' stage-1 checkpoints (those were
     - training.val_every=6             #   validated at 4, 8, 12; best at 12); its best.pt builds the cache
-    - training.stage2_epochs=6         # stage 2 and control (a): the preset's 6 epochs
-    - tracking.birth_score_threshold=0.1   # the rest restates the synthetic preset's own values, so that the
-    - tracking.max_age=4                   # benchmark keeps its recipe if the preset changes
-    - tracking.continuation.enabled=true
-    - model.stage2.fusion_scope=tracks
-    - model.head.tracker_score_threshold=0.1
-    - cache.camera_dropout=0.3
 tj4d:
   preset: tj4d
   # TJ4DRadSet's protocol has no pixel-height filter, so the small 640 x 400 PNG suffices (PNGs decode in full)
@@ -25,13 +30,6 @@ tj4d:
   overrides:                         # the synthetic preset's small model on TJ4D's range, classes and anchors
     - training.num_threads=1
     - training.val_split=test          # the synthetic TJ4D layout holds its clips out as `test`, like TJ4DRadSet
-    - tracking.birth_score_threshold=0.1   # the VoD part's stage-2 recipe, the synthetic preset's values (tj4d.yaml
-    - tracking.max_age=4                   #   keeps the library defaults, not tuned on TJ4D data): births at 0.1, 4
-    - tracking.continuation.enabled=true   #   coasting frames, continuation, fusion near the tracks, the tracker
-    - model.stage2.fusion_scope=tracks     #   reading stage 1 from 0.1, 30 % black training images
-    - model.head.tracker_score_threshold=0.1
-    - cache.camera_dropout=0.3
-    - cache.full_maps=true             # as the synthetic preset: stage 2 trains without a stage-1 forward per sample
     - data.image_size=[320, 200]
     - model.radar.pillar_size=[0.32, 0.32]
     - model.radar.max_points_per_pillar=8
@@ -52,5 +50,4 @@ tj4d:
     - model.stage2.radar_encoder.pfn_channels=[16]
     - training.batch_size=4
     - training.epochs=12
-    - training.stage2_epochs=6
     - training.lr=0.002

@@ -42,8 +42,14 @@ class LayoutRun(_Strict):
 
 class AccuracyConfig(_Strict):
     seeds: int = Field(3, ge=1)
+    stage2_recipe: list[str] = Field(default_factory=list)
+    """Overrides both layouts share (the stage-2 recipe), applied before each layout's own ``overrides``."""
     vod: LayoutRun
     tj4d: LayoutRun | None = None
+
+    def sets(self, layout: LayoutRun) -> list[str]:
+        """The overrides a layout's runs load their preset with: ``stage2_recipe``, then the layout's own."""
+        return [*self.stage2_recipe, *layout.overrides]
 
 
 def load_accuracy_config(path: str | Path | None, overrides: list[str] | None = None) -> AccuracyConfig:
@@ -65,15 +71,15 @@ def load_accuracy_config(path: str | Path | None, overrides: list[str] | None = 
 
 
 def _check_runs(acc: AccuracyConfig, path: Path) -> None:
-    """The detector config of each layout's runs (preset + ``overrides``, + ``model.detector`` for each VoD detector,
+    """The detector config of each layout's runs (preset + ``stage2_recipe`` + ``overrides``, + ``model.detector`` for each VoD detector,
     as :func:`run_accuracy` builds them) validates now, not hours in. The ablation tables' own per-row overrides are
     checked when their rows start."""
     from m3det.config import load as load_config
 
-    runs = [("vod", acc.vod.preset, [*acc.vod.overrides, f"model.detector={det}"], f" with model.detector={det}")
+    runs = [("vod", acc.vod.preset, [*acc.sets(acc.vod), f"model.detector={det}"], f" with model.detector={det}")
             for det in acc.vod.detectors]
     if acc.tj4d is not None:
-        runs.append(("tj4d", acc.tj4d.preset, list(acc.tj4d.overrides), ""))
+        runs.append(("tj4d", acc.tj4d.preset, acc.sets(acc.tj4d), ""))
     for name, preset, overrides, what in runs:
         try:
             load_config(preset, overrides)
@@ -148,14 +154,14 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
     controls = load_tables()["controls"]
     data = _data(out / "data_vod", acc.vod.synth)
     for det in acc.vod.detectors:
-        sets = [*acc.vod.overrides, f"model.detector={det}"]
+        sets = [*acc.sets(acc.vod), f"model.detector={det}"]
         report = run_ablation("controls", controls, data, out / f"vod_{det}", config=acc.vod.preset, overrides=sets,
                               seeds=acc.seeds, device=device, progress=progress, jobs=jobs)
         figures["vod"][det] = report.as_dict()
         md += [f"## VoD layout, stage 1 = {det}", "", format_table(report), ""]
     if acc.tj4d is not None:
         data = _data(out / "data_tj4d", acc.tj4d.synth)
-        sets = list(acc.tj4d.overrides)
+        sets = acc.sets(acc.tj4d)
         report = run_ablation("table3", _stage2_table(acc.seeds), data, out / "tj4d", config=acc.tj4d.preset,
                               overrides=sets, seeds=acc.seeds, device=device, progress=progress, jobs=jobs)
         cfg = load_config(acc.tj4d.preset, sets)

@@ -11,7 +11,7 @@ def test_shipped_benchmark_runs_validate():
     acc = load_accuracy_config(None)
     assert acc.seeds == 5  # README and BENCHMARKS quote the benchmark's 5 seeds
     assert set(acc.vod.detectors) == {"camera_radar", "radar_only"}
-    cfg = load_config(acc.vod.preset, acc.vod.overrides)
+    cfg = load_config(acc.vod.preset, acc.sets(acc.vod))
     # the recipe BENCHMARKS documents, read back through the config system
     assert (cfg.tracking.birth_score_threshold, cfg.tracking.max_age) == (0.1, 4)
     assert cfg.model.stage2.fusion_scope == "tracks"
@@ -22,10 +22,11 @@ def test_shipped_benchmark_runs_validate():
 
 def test_tj4d_part_runs_the_vod_parts_stage2_recipe():
     """The TJ4D layout's own preset keeps the library defaults (births 0.3, max_age 2, fusion over the whole map);
-    the benchmark's TJ4D part restates the VoD part's stage-2 recipe instead, so the two layouts compare."""
+    the benchmark's TJ4D part runs the VoD part's stage-2 recipe instead (``stage2_recipe``, which neither layout's
+    own overrides undo), so the two layouts compare."""
     acc = load_accuracy_config(None)
-    vod = load_config(acc.vod.preset, acc.vod.overrides)
-    tj4d = load_config(acc.tj4d.preset, acc.tj4d.overrides)
+    vod = load_config(acc.vod.preset, acc.sets(acc.vod))
+    tj4d = load_config(acc.tj4d.preset, acc.sets(acc.tj4d))
     plain = load_config(acc.tj4d.preset)
 
     def recipe(c):
@@ -44,6 +45,11 @@ def test_tj4d_part_runs_the_vod_parts_stage2_recipe():
 def test_bad_override_is_refused_at_load():
     with pytest.raises(ConfigError, match=r"vod\.overrides with model\.detector=camera_radar: .*tracking\.max_age"):
         load_accuracy_config(None, ["vod.overrides=[tracking.max_age=-1]"])
+
+
+def test_bad_recipe_entry_is_refused_at_load():
+    with pytest.raises(ConfigError, match=r"vod\.overrides with model\.detector=camera_radar: .*tracking\.max_age"):
+        load_accuracy_config(None, ["stage2_recipe=[tracking.max_age=-1]"])
 
 
 def test_unknown_detector_is_refused_at_load():
