@@ -85,7 +85,8 @@ tables:
     seeds: 3
     variants:
       - {name: stage1, kind: stage1, marks: [stage 1]}
-      # The tracker alone: stage 1's boxes and its coasting tracks' predictions, whatever the preset says.
+      # The tracker alone: stage 1's boxes and its coasting tracks' predictions (continuation whatever the preset
+      # says; rescored where the preset rescores, as the stage-2 rows are).
       - name: stage1_tracked
         kind: stage1_tracked
         marks: ["stage 1 + track continuation"]

@@ -370,6 +370,20 @@ class ContinuationConfig(_Strict):
     """m: no prediction is output within this BEV centre distance of an output box of its class."""
 
 
+class RescoringConfig(_Strict):
+    """Track rescoring: a second tracker follows the output boxes (every box may start a track) and each box's score
+    becomes ``(1 - weight) * score + weight * mean score of its track's earlier boxes`` (0 for a box that starts a
+    track), so boxes on objects found over several frames rank above strays (m3det/tracking/rescoring.py). Applied
+    last, to the boxes above ``model.head.score_threshold``: rescored scores may fall below it. Off in every preset:
+    on the synthetic data it adds 1.9 mAP to stage 2 and 2.8 to control (b), and 2.4-3.5 ms a frame, which takes
+    the step past 1.3x stage 1's time (docs/BENCHMARKS.md)."""
+
+    enabled: bool = False
+    weight: float = Field(0.4, ge=0, le=1)
+    """Share of the track's past in the score. 0.4: the best of 0.3-0.7 on a synthetic world of another seed than
+    the benchmark's (docs/BENCHMARKS.md, "Stage 2 vs stage 1", session 16)."""
+
+
 class TrackingConfig(_Strict):
     giou_thr_low: float = Field(-0.5, ge=-1, le=1)
     giou_thr_high: float = Field(0.0, ge=-1, le=1)
@@ -405,6 +419,7 @@ class TrackingConfig(_Strict):
     outside the top max_candidates (the paper's literal reading: no)."""
     ego_motion: EgoMotionConfig = Field(default_factory=EgoMotionConfig)
     continuation: ContinuationConfig = Field(default_factory=ContinuationConfig)
+    rescoring: RescoringConfig = Field(default_factory=RescoringConfig)
 
     @model_validator(mode="after")
     def _thr(self) -> "TrackingConfig":

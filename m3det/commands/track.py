@@ -1,5 +1,5 @@
-"""``m3det track --data DIR --det DIR [--gt DIR] [--json FILE] [--continuation DIR]``: run the tracker over KITTI
-detection files."""
+"""``m3det track --data DIR --det DIR [--gt DIR] [--json FILE] [--continuation DIR [--rescore]]``: run the tracker
+over KITTI detection files."""
 
 from __future__ import annotations
 
@@ -39,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "outputs (turned on here; the rest of tracking.continuation applies; down to "
                              "model.head.score_threshold, through the protocol's output filter): the tracker-only "
                              "baseline of the stream's continuation, for any detector's files")
+    parser.add_argument("--rescore", action="store_true",
+                        help="with --continuation: also rescore the boxes written there from their tracks' pasts "
+                             "(tracking.rescoring, turned on here): the tracker-only baseline of the stream's "
+                             "rescoring")
     add_config_arguments(parser)
 
 
@@ -50,8 +54,14 @@ def run(args: argparse.Namespace) -> int:
     if kind is None and not args.config:
         raise DataError(args.data, "cannot tell the dataset type from the layout; pass --dataset vod|tj4d")
     cfg = load_config(args, default=kind or "vod")
+    if args.rescore and not args.continuation:
+        raise ConfigError("--rescore rescores the boxes that --continuation DIR writes: pass --continuation DIR")
     if args.continuation:
         cfg.tracking.continuation.enabled = True
+    if args.rescore:
+        cfg.tracking.rescoring.enabled = True
+    if args.world_frame:  # both the tracker and the output tracker of --rescore
+        cfg.tracking.world_frame = args.world_frame
     kind = kind or cfg.data.dataset
     if cfg.data.dataset != kind:
         raise ConfigError(f"data.dataset: {cfg.data.dataset!r} in the config, but {args.data} is read as {kind}")
@@ -81,7 +91,8 @@ def run(args: argparse.Namespace) -> int:
         from m3det.tracking.offline import write_continued_detections
 
         added = write_continued_detections(ds, frames, detections, cfg, args.continuation)
-        print(f"wrote {len(frames)} detection files with {added} continued tracks to {args.continuation}")
+        rescored = ", rescored" if cfg.tracking.rescoring.enabled else ""
+        print(f"wrote {len(frames)} detection files with {added} continued tracks{rescored} to {args.continuation}")
     if args.plot:
         from m3det.tracking.plot import plot_trajectories
 

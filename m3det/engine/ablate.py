@@ -208,7 +208,8 @@ def tracked_detections_dir(out: Path, name: str) -> Path:
 def _score_stage1_tracked(name: str, cfg: Config, ds, val_ids: list[str], out: Path) -> dict:
     """Figures of stage 1's validation detections (``OUT/stage1_val_detections``) tracked clip by clip with the
     row's ``cfg`` (:func:`m3det.tracking.offline.continued_detections`: the coasting tracks that
-    ``tracking.continuation`` outputs added), written to :func:`tracked_detections_dir` and scored from there."""
+    ``tracking.continuation`` outputs added, and rescored where ``tracking.rescoring`` is on), written to
+    :func:`tracked_detections_dir` and scored from there."""
     from m3det.evaluation.kitti_format import read_label_folder
     from m3det.tracking.offline import read_detections, run_tracker, write_continued_detections
 

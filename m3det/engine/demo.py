@@ -141,8 +141,9 @@ class StreamedFrame:
 
 @torch.no_grad()
 def stream_clip(model, frames: list, cfg: Config, progress: bool = True) -> list[StreamedFrame]:
-    """Stream ``frames`` (one clip, time order) through the model; keep each frame's stage-1 and stage-2 boxes
-    (above ``model.head.score_threshold``) and the tracker's record."""
+    """Stream ``frames`` (one clip, time order) through the model; keep each frame's stage-1 boxes (above
+    ``model.head.score_threshold``), the stream's output boxes (:meth:`~m3det.engine.stream.M3Detector.step`) and
+    the tracker's record."""
     from m3det.engine.evaluate import to_frame_boxes
 
     thr = cfg.model.head.score_threshold
@@ -155,7 +156,7 @@ def stream_clip(model, frames: list, cfg: Config, progress: bool = True) -> list
         tracks = model.bank.records[-1]
         aug = batch.radar_aug[0]
         boxes1 = to_frame_boxes(s1.detections.above(thr), aug, classes)
-        boxes2 = to_frame_boxes(dets.above(thr), aug, classes)
+        boxes2 = to_frame_boxes(dets, aug, classes)  # the stream's output set (already cut)
         xy = np.asarray(tracks.boxes_ego, dtype=np.float64)[:, :2]
         out.append(StreamedFrame(frame, boxes1, boxes2, np.asarray(tracks.track_ids), xy))
     return out

@@ -3,7 +3,8 @@
 One path for ``m3det eval`` and the validation inside ``m3det train``:
 
 1. predict: every frame of the split through the eval pipeline and the model; detections at or above
-   ``model.head.score_threshold``, mapped back to the frame's original radar frame (``radar_aug`` undone);
+   ``model.head.score_threshold`` (a stream with ``tracking.rescoring`` rescores them after that cut), mapped back
+   to the frame's original radar frame (``radar_aug`` undone);
 2. filter: the protocol's output filter (:func:`m3det.evaluation.filters.filter_detections`);
 3. write: one ``<frame_id>.txt`` per evaluated frame, empty when nothing was detected
    (:func:`m3det.evaluation.kitti_format.write_detections`, readable by the official devkits);

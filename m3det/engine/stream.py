@@ -33,7 +33,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from m3det.config import Config
+from m3det.config import Config, TrackingConfig
 from m3det.data.pipeline import Pipeline, collate
 from m3det.engine.amp import autocast_context
 from m3det.engine.evaluate import to_frame_boxes
@@ -50,6 +50,7 @@ from m3det.tracking.ego_motion import WorldFrame
 from m3det.tracking.memory_bank import BankFrame, MemoryBank
 from m3det.tracking.records import FrameTracks
 from m3det.tracking.continuation import continuation
+from m3det.tracking.rescoring import output_tracking, rescore
 from m3det.tracking.tracker import Tracker, TrackerDetections, TrackerFrameOutput
 
 __all__ = ["stream_order", "starts_new_clip", "tracker_detections", "without_targets", "ClipTracker",
@@ -111,11 +112,14 @@ class ClipTracker:
 
     Args:
         cfg: the full config (``tracking``, F_G's grid, ``data.max_gap_s``).
+        tracking: a tracking section to use instead of ``cfg.tracking`` (the output tracker of
+            ``tracking.rescoring``).
     """
 
-    def __init__(self, cfg: Config):
-        self.tracker = Tracker(cfg.tracking, fg_grid(cfg))
-        self.world = WorldFrame(cfg.tracking.world_frame, cfg.tracking)
+    def __init__(self, cfg: Config, tracking: TrackingConfig | None = None):
+        tracking = tracking or cfg.tracking
+        self.tracker = Tracker(tracking, fg_grid(cfg))
+        self.world = WorldFrame(tracking.world_frame, tracking)
         self.max_gap_s = cfg.data.max_gap_s
         self.last: tuple[str, float] | None = None
         self.output: TrackerFrameOutput | None = None
@@ -133,12 +137,18 @@ class ClipTracker:
 
     def step(self, frame: Frame, dets: Detections) -> FrameTracks:
         """Track ``frame`` (the raw frame: the world frame may need its radar points) given its detections."""
+        return FrameTracks.from_tracker_output(self.track(frame, dets))
+
+    def track(self, frame: Frame, dets: Detections, pose: np.ndarray | None = None) -> TrackerFrameOutput:
+        """:meth:`step` without the stage-2 record: the tracker's full output of the frame. ``pose``: the frame's
+        ``[4, 4]`` T_world_sensor when another tracker of the stream has it already (None: this one's world frame)."""
         if self.begins_clip(frame):
             self.reset()
-        out = self.tracker.step(tracker_detections(dets), frame.time, self.world.pose(frame))
+        pose = self.world.pose(frame) if pose is None else pose
+        out = self.tracker.step(tracker_detections(dets), frame.time, pose)
         self.last = (frame.clip, float(frame.time))
         self.output = out
-        return FrameTracks.from_tracker_output(out)
+        return out
 
 
 @dataclass
@@ -151,6 +161,8 @@ class _Stream:
     shares_head: bool
     """:meth:`M3Detector.shares_head` when the stream started: the weights stay frozen while it lasts (the bank's
     kept step features assume it too), so the comparison is made once per stream, not per frame."""
+    rescorer: ClipTracker | None = None
+    """The tracker of the output boxes (``tracking.rescoring``; None when off)."""
     missing_images: int = 0
     """Frames given without an image that streamed on with a black one (``data.stream_missing_image: black``)."""
 
@@ -214,8 +226,10 @@ class M3Detector(nn.Module):
     def reset(self) -> None:
         """Forget the stream: the next :meth:`step` starts a clip (empty bank, fresh tracker). Call it after
         changing the weights: a stream assumes them frozen."""
+        tracking = self.cfg.tracking
+        rescorer = ClipTracker(self.cfg, output_tracking(tracking)) if tracking.rescoring.enabled else None
         self._stream = _Stream(Pipeline(self.cfg, train=False), ClipTracker(self.cfg), MemoryBank.from_config(self.cfg),
-                               self.shares_head())
+                               self.shares_head(), rescorer)
 
     @property
     def bank(self) -> MemoryBank | None:
@@ -297,7 +311,25 @@ class M3Detector(nn.Module):
         if self.cfg.tracking.continuation.enabled:
             with t("track continuation"):
                 dets = self._continue_tracks(dets, st.tracker.output, traj, frame.frame_id)
+        if st.rescorer is not None:
+            with t("track rescoring"):
+                dets = self._rescore(dets, frame)
         return dets, batch, output
+
+    def _rescore(self, dets: Detections, frame: Frame) -> Detections:
+        """``dets`` rescored by ``tracking.rescoring`` from their output tracks' pasts. Control (c) rescores each box
+        with the past of another box of the frame (a seeded random cycle over them)."""
+        st = self._stream
+        out = st.rescorer.track(frame, dets, pose=st.tracker.output.pose)  # one ego-motion estimate a frame
+        history_of = None
+        if self.cfg.model.stage2.control_shuffle_history and len(dets) >= 2:
+            from m3det.engine.stage2_data import history_cycle, shuffle_generator
+
+            gen = shuffle_generator(self.cfg.training.seed, frame.frame_id, "rescoring")
+            history_of = history_cycle(torch.zeros(len(dets), dtype=torch.int64), gen).numpy()
+        scores = rescore(dets.scores.detach().double().cpu().numpy(), out,
+                         self.cfg.tracking.rescoring.weight, history_of)
+        return replace(dets, scores=torch.as_tensor(scores, dtype=dets.scores.dtype, device=dets.scores.device))
 
     def _continue_tracks(self, dets: Detections, out: TrackerFrameOutput, traj: TrajectoryBatch, frame_id: str
                          ) -> Detections:
@@ -336,9 +368,9 @@ class M3Detector(nn.Module):
     def step(self, frame: Frame) -> Detections:
         """Detect one frame online from it and the memory bank: stage 2's decoded detections in the frame's radar
         frame (with ``tracking.continuation``, then the continued tracks' boxes), down to
-        ``model.head.score_threshold`` (the evaluated set; stage 1's detections, which the tracker reads, go down to
-        ``model.head.tracker_score_threshold``). Frames of a clip must come in time order; another clip or a time
-        gap resets the stream."""
+        ``model.head.score_threshold`` (the evaluated set; with ``tracking.rescoring`` their scores are rescored after
+        that cut; stage 1's detections, which the tracker reads, go down to ``model.head.tracker_score_threshold``).
+        Frames of a clip must come in time order; another clip or a time gap resets the stream."""
         was_training = self.training
         self.eval()
         try:
@@ -356,7 +388,8 @@ class StreamPredict:
     def predict_frames(self, model: M3Detector, ds, frame_ids: Sequence[str], cfg: Config, device: torch.device,
                        skip: SkipLog | None = None, progress: bool = True, desc: str = "eval"
                        ) -> dict[str, tuple[Boxes3D, object]]:
-        """``{frame_id: (boxes above the score threshold, original calibration)}``, like the batch path."""
+        """``{frame_id: (the stream's output boxes, original calibration)}``, like the batch path (the output is cut
+        at the score threshold; ``tracking.rescoring`` rescores it after the cut)."""
         return stream_predict(model, ds, frame_ids, cfg, device, skip, progress, desc)
 
 
@@ -365,7 +398,6 @@ def stream_predict(model: M3Detector, ds, frame_ids: Sequence[str], cfg: Config,
                    ) -> dict[str, tuple[Boxes3D, object]]:
     """Stream ``frame_ids`` (:func:`stream_order`) through ``model``; bad frames follow ``data.on_error``."""
     skip = skip if skip is not None else SkipLog(cfg.data.on_error)
-    thr = cfg.model.head.score_threshold
     classes = list(cfg.data.classes)
     order = [f for _, fids in stream_order(ds, frame_ids) for f in fids]
     was_training = model.training
@@ -381,7 +413,8 @@ def stream_predict(model: M3Detector, ds, frame_ids: Sequence[str], cfg: Config,
             except DataError as exc:
                 skip.handle([(fid, exc.path, exc.problem)])
                 continue
-            out[fid] = (to_frame_boxes(dets.above(thr), batch.radar_aug[0], classes), frame.calib)
+            # the step's output is already cut at the threshold (rescored scores may then fall below it)
+            out[fid] = (to_frame_boxes(dets, batch.radar_aug[0], classes), frame.calib)
     finally:
         model.train(was_training)
     return out

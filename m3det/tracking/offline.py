@@ -23,7 +23,8 @@ from m3det.tracking.ego_motion import WorldFrame
 from m3det.tracking.tracker import Tracker, TrackerDetections, TrackerFrameOutput
 
 __all__ = ["FrameTracks", "map_class_names", "read_detections", "read_gt_tracks", "run_tracker",
-           "tracks_to_json", "evaluate_tracks", "continued_detections", "write_continued_detections"]
+           "tracks_to_json", "evaluate_tracks", "continued_detections", "rescored_scores",
+           "write_continued_detections"]
 
 
 @dataclass
@@ -180,17 +181,18 @@ def _bev_only(boxes: Boxes3D) -> Boxes3D:
 
 
 def continued_detections(frames: list[FrameTracks], detections: Mapping[str, TrackerDetections], cfg,
-                         calibs: Mapping) -> tuple[dict[str, Boxes3D], int]:
+                         calibs: Mapping, ds=None) -> tuple[dict[str, Boxes3D], int]:
     """``({frame_id: Boxes3D}, continued)``: each tracked frame's radar-frame detections and, with
     ``cfg.tracking.continuation.enabled``, the coasting tracks it outputs beside them
-    (:func:`m3det.tracking.continuation.continuation`) scoring at least ``model.head.score_threshold``, through the
-    protocol's output filter (``calibs``: ``{frame_id: Calibration}``) as every detection writer does; ``continued``
-    counts the continued boxes kept. The tracker-only counterpart of the stream's continuation."""
+    (:func:`m3det.tracking.continuation.continuation`) scoring at least ``model.head.score_threshold``; with
+    ``cfg.tracking.rescoring.enabled`` all of them rescored (:func:`rescored_scores`: needs ``ds``); then through the
+    protocol's output filter (``calibs``: ``{frame_id: Calibration}``) as every detection writer does. ``continued``
+    counts the continued boxes kept. The tracker-only counterpart of the stream's continuation and rescoring."""
     from m3det.evaluation.filters import detection_mask
     from m3det.tracking.continuation import continuation
 
     classes = np.asarray(cfg.data.classes, dtype=object)
-    out, continued = {}, 0
+    merged: dict[str, TrackerDetections] = {}
     for ft in frames:
         det = detections[ft.frame_id]
         boxes, labels, scores = det.boxes, det.labels, det.scores
@@ -200,11 +202,30 @@ def continued_detections(frames: list[FrameTracks], detections: Mapping[str, Tra
             boxes = np.concatenate([boxes, c.boxes[keep]])
             labels = np.concatenate([labels, c.labels[keep]])
             scores = np.concatenate([scores, c.scores[keep]])
-        b = Boxes3D(boxes, classes[labels], scores=scores)
+        merged[ft.frame_id] = TrackerDetections(boxes, scores, labels)
+    if cfg.tracking.rescoring.enabled:
+        if ds is None:
+            raise ValueError("rescoring runs a tracker over the clips: pass the dataset (ds)")
+        rescored = rescored_scores(ds, merged, cfg)
+        merged = {f: TrackerDetections(d.boxes, rescored[f], d.labels) for f, d in merged.items()}
+    out, continued = {}, 0
+    for ft in frames:
+        d = merged[ft.frame_id]
+        b = Boxes3D(d.boxes, classes[d.labels], scores=d.scores)
         mask = detection_mask(b, calibs[ft.frame_id], cfg.data, cfg.evaluation)
-        continued += int(mask[len(det.scores):].sum())
+        continued += int(mask[len(detections[ft.frame_id].scores):].sum())
         out[ft.frame_id] = b.select(mask)
     return out, continued
+
+
+def rescored_scores(ds, detections: Mapping[str, TrackerDetections], cfg) -> dict[str, np.ndarray]:
+    """``{frame_id: [N] scores}``: every frame's boxes rescored by ``tracking.rescoring`` from the tracks a second
+    tracker (:func:`m3det.tracking.rescoring.output_tracking`) follows them on, clip by clip as the stream does."""
+    from m3det.tracking.rescoring import output_tracking, rescore
+
+    out_cfg = cfg.model_copy(update={"tracking": output_tracking(cfg.tracking)})
+    return {ft.frame_id: rescore(detections[ft.frame_id].scores, ft.output, cfg.tracking.rescoring.weight)
+            for ft in run_tracker(ds, detections, out_cfg)}
 
 
 def write_continued_detections(ds, frames: list[FrameTracks], detections: Mapping[str, TrackerDetections], cfg,
@@ -214,7 +235,7 @@ def write_continued_detections(ds, frames: list[FrameTracks], detections: Mappin
     from m3det.evaluation.kitti_format import write_detections
 
     calibs = {ft.frame_id: ds.read_calib(ft.frame_id) for ft in frames}
-    boxes, continued = continued_detections(frames, detections, cfg, calibs)
+    boxes, continued = continued_detections(frames, detections, cfg, calibs, ds)
     for fid, b in boxes.items():
         write_detections(folder, fid, b, calibs[fid])
     return continued

@@ -338,6 +338,17 @@ def test_step_scores_reach_mstr_while_streaming(world, monkeypatch):
     assert len(seen) == 8 and any(bool((s > 0).any()) for s in seen)
 
 
+def streamed_side_by_side(off, on, ds):
+    """Each frame of ``ds``'s first clip streamed through both models: ``(frame, off's detections, on's)``."""
+    for model in (off, on):
+        model.eval()
+        model.reset()
+    for fid in ds.clips()[0].frame_ids:
+        frame = ds.read(fid)
+        with torch.no_grad():
+            yield frame, off.step(frame), on.step(frame)
+
+
 @pytest.mark.parametrize("control_c", [False, True])
 def test_track_continuation_appends_the_coasting_tracks_it_picks(world, control_c):
     """``tracking.continuation``: each streamed frame holds stage 2's detections as without it, then the coasting
@@ -354,13 +365,8 @@ def test_track_continuation_appends_the_coasting_tracks_it_picks(world, control_
     ds = open_dataset(world.data, cfg, load_images=True)
     thr = cfg.model.head.score_threshold
     added = moved = judged_apart = 0
-    for model in (off, on):
-        model.eval()
-        model.reset()
-    for fid in ds.clips()[0].frame_ids:
-        frame = ds.read(fid)
-        with torch.no_grad():
-            d_off, d_on = off.step(frame), on.step(frame)
+    for frame, d_off, d_on in streamed_side_by_side(off, on, ds):
+        fid = frame.frame_id
         n = len(d_off)
         assert torch.equal(d_on.boxes[:n], d_off.boxes) and torch.equal(d_on.scores[:n], d_off.scores)
         out = on.clip_tracker.output
@@ -384,3 +390,51 @@ def test_track_continuation_appends_the_coasting_tracks_it_picks(world, control_
         added += int(keep.sum())
     assert added > 0  # some coasting track was continued, so the comparison above is not vacuous
     assert (moved > 0 and judged_apart > 0) if control_c else judged_apart == 0  # (c): another track's past
+
+
+@pytest.mark.parametrize("control_c", [False, True])
+def test_track_rescoring_blends_each_output_box_with_its_tracks_earlier_scores(world, control_c):
+    """``tracking.rescoring``: each streamed frame holds the boxes it holds without it, rescored as
+    ``(1 - w) * score + w * past``, where ``past`` is the mean of the earlier scores of the box's track, followed here
+    by a tracker of the test's own over the unrescored output (per-track lists of scores); under control (c) each
+    box takes the past of the box the frame's seeded cycle gives it."""
+    from m3det.engine.stage2_data import history_cycle, shuffle_generator
+    from m3det.engine.stream import tracker_detections
+    from m3det.geometry.bev import fg_grid
+    from m3det.tracking.rescoring import output_tracking
+    from m3det.tracking.tracker import Tracker
+
+    extra = ["model.stage2.control_shuffle_history=true"] if control_c else []
+    cont = ["tracking.continuation.enabled=true", "tracking.continuation.min_hits=1",
+            "tracking.continuation.min_track_score=0"]
+    off, _ = restore_stage2(world, *extra, *cont)
+    on, cfg = restore_stage2(world, *extra, *cont, "tracking.rescoring.enabled=true", "tracking.rescoring.weight=0.3")
+    ds = open_dataset(world.data, cfg, load_images=True)
+    tracker = Tracker(output_tracking(cfg.tracking), fg_grid(cfg))
+    past: dict[int, list[float]] = {}
+    with_past = moved = 0
+    for frame, d_off, d_on in streamed_side_by_side(off, on, ds):
+        fid = frame.frame_id
+        assert torch.equal(d_on.boxes, d_off.boxes) and torch.equal(d_on.labels, d_off.labels)
+        out = tracker.step(tracker_detections(d_off), frame.time, frame.pose)
+        s = d_off.scores.double().numpy()
+        mean = np.zeros(len(s))
+        for r in np.flatnonzero(out.det_index >= 0):
+            i, earlier = out.det_index[r], past.setdefault(int(out.track_ids[r]), [])
+            mean[i] = np.mean(earlier) if earlier else 0.0
+            with_past += bool(earlier)
+            earlier.append(float(s[i]))
+        if control_c and len(s) >= 2:
+            src = history_cycle(torch.zeros(len(s), dtype=torch.int64),
+                                shuffle_generator(cfg.training.seed, fid, "rescoring")).numpy()
+            moved += int((src != np.arange(len(s))).any())
+            mean = mean[src]
+        np.testing.assert_allclose(d_on.scores.numpy(), 0.7 * s + 0.3 * mean, rtol=1e-5, atol=1e-6)
+    assert with_past > 0  # some box had a past, so the comparison is not vacuous
+    assert moved > 0 if control_c else moved == 0
+    # the next clip restarts the output tracker: its first frame's boxes all start tracks (no past, any cycle)
+    frame = ds.read(ds.clips()[1].frame_ids[0])
+    with torch.no_grad():
+        d_off, d_on = off.step(frame), on.step(frame)
+    assert len(d_off) > 0
+    np.testing.assert_allclose(d_on.scores.numpy(), 0.7 * d_off.scores.double().numpy(), rtol=1e-5, atol=1e-6)

@@ -151,3 +151,36 @@ def test_continuation_adds_the_dropped_car_back_and_keeps_the_input(dropped_car,
     assert kept > 0 and continued >= 1 and f"with {continued} continued tracks" in capsys.readouterr().out
     rc = main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic", "--continuation", str(det)])
     assert rc == 2 and "overwrite the input" in capsys.readouterr().err
+
+
+def test_rescore_blends_the_written_boxes_with_their_tracks_past(dropped_car, tmp_path, capsys):
+    """Labels as detections (score 1) with ``--continuation --rescore`` at the preset's weight w: in the clip's first
+    frame every box starts a track ((1 - w) * 1); the dropped car's continued box in frame 4 (0.5: one coasted
+    frame) scores (1 - w) * 0.5 + w * 1, its output track having held the car at 1 in frames 0-3; in frame 5 the
+    car's box scores (1 - w) * 1 + w * (4 * 1 + 0.5) / 5 (the continued 0.5 joined its past). ``--rescore``
+    without ``--continuation`` is refused."""
+    from m3det.config import load
+    from m3det.evaluation.kitti_format import read_label_file
+
+    data, det, fid, dropped = dropped_car
+    w = load("synthetic").tracking.rescoring.weight
+    out = tmp_path / "rescored"
+    assert main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic", "--continuation",
+                 str(out), "--rescore"]) == 0
+    assert "rescored to" in capsys.readouterr().out
+    files = sorted(out.glob("*.txt"))
+    assert files[4].stem == fid
+    f = dropped.split()
+
+    def car_scores(p):  # scores of the Car boxes within 1.5 m of the dropped car's frame-4 position
+        got = read_label_file(p, require_score=True)
+        d = np.hypot(got.loc[:, 0] - float(f[11]), got.loc[:, 2] - float(f[13]))
+        return got.score[(d < 1.5) & (got.names == "Car")]
+
+    first = read_label_file(files[0], require_score=True).score
+    assert len(first) > 0
+    np.testing.assert_allclose(first, 1 - w, atol=1e-3)
+    np.testing.assert_allclose(car_scores(files[4]), [(1 - w) * 0.5 + w], atol=1e-3)
+    np.testing.assert_allclose(car_scores(files[5]), [(1 - w) + w * 4.5 / 5], atol=1e-3)
+    rc = main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic", "--rescore"])
+    assert rc == 2 and "--continuation DIR" in capsys.readouterr().err
