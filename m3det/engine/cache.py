@@ -559,7 +559,8 @@ class Stage2Cache:
             for k in IGNORED_DATA_KEYS:
                 d["data"].pop(k, None)
             d["model"].pop("stage2")
-            d["tracking"].pop("continuation")  # output only: the stored records do not depend on it
+            for output_only in ("continuation", "rescoring"):  # the stored records do not depend on them
+                d["tracking"].pop(output_only, None)
         for section in ("data", "model", "tracking"):
             diff = _first_difference(mine[section], theirs[section], section)
             if diff is not None:

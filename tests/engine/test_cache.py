@@ -194,7 +194,8 @@ def test_the_cache_refuses_what_it_does_not_hold(world, caches, tmp_path):
     cache.check_compatible(stage2_cfg("model.stage2.num_frames=2", "model.stage2.use_goa=false",
                                       "data.on_error=skip"))  # stage-2 ablations share a cache
     cache.check_compatible(stage2_cfg("tracking.continuation.enabled=true", "tracking.continuation.min_hits=1"))
-    # ... and track continuation, which only adds output boxes, changes nothing the cache holds
+    cache.check_compatible(stage2_cfg("tracking.rescoring.enabled=true", "tracking.rescoring.weight=0.9"))
+    # ... and track continuation and rescoring, which only change the output, change nothing the cache holds
     with pytest.raises(DataError, match="not in the cache"):
         Stage2Dataset(cache, ds.frame_ids("val"), cfg, ds)
     with pytest.raises(ConfigError, match="already holds a stage-2 cache"):
