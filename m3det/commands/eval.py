@@ -33,6 +33,11 @@ def run(args: argparse.Namespace) -> int:
     print(report.score.table())
     print(f"{report.num_frames} frames, {report.num_detections} detections, {report.seconds:.1f} s"
           + (f"; detection files in {args.out}" if args.out else ""))
+    # the stream's output steps that use the tracks' pasts: figures with and without them differ (BENCHMARKS)
+    track_output = None
+    if restored.stage.name == "stage2":
+        track_output = {"continuation": cfg.tracking.continuation.enabled, "rescoring": cfg.tracking.rescoring.enabled}
+        print("track output: " + ", ".join(f"{k} {'on' if v else 'off'}" for k, v in track_output.items()))
     for line in report.skipped.report():
         print(line)
     if args.json:
@@ -40,6 +45,6 @@ def run(args: argparse.Namespace) -> int:
             "stage": restored.stage.name, "checkpoint": str(args.checkpoint), "split": split,
             "protocol": report.score.protocol, "frames": report.num_frames, "detections": report.num_detections,
             "seconds": report.seconds, "headline": report.headline, "result": report.score.result,
-            "skipped": report.skipped.as_dict()})
+            "track_output": track_output, "skipped": report.skipped.as_dict()})
         print(f"wrote {args.json}")
     return 0

@@ -97,10 +97,17 @@ def test_a_new_clip_a_time_gap_or_a_step_back_resets_the_bank_and_the_tracker(mo
 
 
 def test_streaming_a_clip_gives_the_eval_files(world, model_cfg_ds, tmp_path):
+    import json
+
     model, cfg, ds = model_cfg_ds
     val_dir = tmp_path / "eval"
     assert main(["eval", "--checkpoint", str(world.stage2), "--data", str(world.data), "--split", "val",
-                 "--out", str(val_dir), "--no-progress"]) == 0
+                 "--out", str(val_dir), "--no-progress", "--json", str(tmp_path / "e.json")]) == 0
+    assert json.loads((tmp_path / "e.json").read_text())["track_output"] == {
+        "continuation": cfg.tracking.continuation.enabled, "rescoring": False}  # which output steps ran
+    assert main(["eval", "--checkpoint", str(world.stage2), "--data", str(world.data), "--split", "val",
+                 "--no-progress", "--set", "tracking.rescoring.enabled=true", "--json", str(tmp_path / "r.json")]) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["track_output"]["rescoring"] is True
     (clip,) = [c for c in ds.clips() if c.frame_ids[0] in ds.frame_ids("val")]
     model.reset()
     preds = {}
