@@ -220,7 +220,8 @@ def continued_detections(frames: list[FrameTracks], detections: Mapping[str, Tra
 
 def rescored_scores(ds, detections: Mapping[str, TrackerDetections], cfg) -> dict[str, np.ndarray]:
     """``{frame_id: [N] scores}``: every frame's boxes rescored by ``tracking.rescoring`` from the tracks a second
-    tracker (:func:`m3det.tracking.rescoring.output_tracking`) follows them on, clip by clip as the stream does."""
+    tracker (:func:`m3det.tracking.rescoring.output_tracking`) follows them on, clip by clip (as :func:`run_tracker`
+    does: the stream also restarts at a time gap within a clip)."""
     from m3det.tracking.rescoring import output_tracking, rescore
 
     out_cfg = cfg.model_copy(update={"tracking": output_tracking(cfg.tracking)})
