@@ -375,7 +375,7 @@ class RescoringConfig(_Strict):
     becomes ``(1 - weight) * score + weight * mean score of its track's earlier boxes`` (0 for a box that starts a
     track), so boxes on objects found over several frames rank above strays (m3det/tracking/rescoring.py). Applied
     last, to the boxes above ``model.head.score_threshold``: rescored scores may fall below it. Off in every preset:
-    on the synthetic data it adds 1.9 mAP to stage 2 and 2.8 to control (b), and 2.4-3.5 ms a frame, which takes
+    on the synthetic data it adds 1.8 mAP to stage 2 and 2.8 to control (b), and 2.4-3.5 ms a frame, which takes
     the step past 1.3x stage 1's time (docs/BENCHMARKS.md)."""
 
     enabled: bool = False

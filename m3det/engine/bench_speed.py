@@ -7,7 +7,8 @@ a fixed torch thread count, medians over the frames after the warm-up:
   threshold ``model.head.score_threshold`` (a single-frame detector's whole cost);
 * ``stage2``: :meth:`~m3det.engine.stream.M3Detector.step_outputs` on the frame: the pipeline, stage 1 decoded down
   to the tracker's lower ``tracker_score_threshold`` (NMS over the extra low boxes is M3's cost, so it is counted
-  here and not in ``stage1``), the tracker, the memory-bank push, trajectory assembly, the crops, stage 2 and its NMS;
+  here and not in ``stage1``), the tracker, the memory-bank push, trajectory assembly, the crops, stage 2 and its NMS,
+  then track continuation and rescoring where the config turns them on;
   :class:`~m3det.engine.timing.PartTimer` splits this step into its parts (``parts_ms``, a second table);
 * ``naive``: what the memory bank avoids: the same stage-1 modules run again, batched, on the ``n - 1`` previous
   frames of the window every step for their F_G and F_L (their pipeline samples are kept, so only the network is

@@ -12,7 +12,9 @@ one checkpoint) and its online loop. Per frame, :meth:`M3Detector.step`:
    assembly path), crops the bank's maps at the current step, runs stage 2's branches on that step
    (:meth:`~m3det.models.m3.second_stage.SecondStage.step_features`) and keeps the result in the bank; the earlier
    steps are read back from the frames that kept them (each was its frame's current step), then MSTR, the
-   fusion and the head run on the current F_G.
+   fusion and the head run on the current F_G;
+5. with ``tracking.continuation``, appends the established coasting tracks' predictions;
+6. with ``tracking.rescoring``, rescores the boxes from their output tracks' pasts (a second tracker).
 
 History frames are never run through stage 1 again, nor (but for control (c), which reads other tracks' steps)
 through stage 2's per-step branches.
