@@ -35,7 +35,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from m3det.config import Config, TrackingConfig
+from m3det.config import Config
 from m3det.data.pipeline import Pipeline, collate
 from m3det.engine.amp import autocast_context
 from m3det.engine.evaluate import to_frame_boxes
@@ -114,14 +114,11 @@ class ClipTracker:
 
     Args:
         cfg: the full config (``tracking``, F_G's grid, ``data.max_gap_s``).
-        tracking: a tracking section to use instead of ``cfg.tracking`` (the output tracker of
-            ``tracking.rescoring``).
     """
 
-    def __init__(self, cfg: Config, tracking: TrackingConfig | None = None):
-        tracking = tracking or cfg.tracking
-        self.tracker = Tracker(tracking, fg_grid(cfg))
-        self.world = WorldFrame(tracking.world_frame, tracking)
+    def __init__(self, cfg: Config):
+        self.tracker = Tracker(cfg.tracking, fg_grid(cfg))
+        self.world = WorldFrame(cfg.tracking.world_frame, cfg.tracking)
         self.max_gap_s = cfg.data.max_gap_s
         self.last: tuple[str, float] | None = None
         self.output: TrackerFrameOutput | None = None
@@ -139,18 +136,12 @@ class ClipTracker:
 
     def step(self, frame: Frame, dets: Detections) -> FrameTracks:
         """Track ``frame`` (the raw frame: the world frame may need its radar points) given its detections."""
-        return FrameTracks.from_tracker_output(self.track(frame, dets))
-
-    def track(self, frame: Frame, dets: Detections, pose: np.ndarray | None = None) -> TrackerFrameOutput:
-        """:meth:`step` without the stage-2 record: the tracker's full output of the frame. ``pose``: the frame's
-        ``[4, 4]`` T_world_sensor when another tracker of the stream has it already (None: this one's world frame)."""
         if self.begins_clip(frame):
             self.reset()
-        pose = self.world.pose(frame) if pose is None else pose
-        out = self.tracker.step(tracker_detections(dets), frame.time, pose)
+        out = self.tracker.step(tracker_detections(dets), frame.time, self.world.pose(frame))
         self.last = (frame.clip, float(frame.time))
         self.output = out
-        return out
+        return FrameTracks.from_tracker_output(out)
 
 
 @dataclass
@@ -163,8 +154,9 @@ class _Stream:
     shares_head: bool
     """:meth:`M3Detector.shares_head` when the stream started: the weights stay frozen while it lasts (the bank's
     kept step features assume it too), so the comparison is made once per stream, not per frame."""
-    rescorer: ClipTracker | None = None
-    """The tracker of the output boxes (``tracking.rescoring``; None when off)."""
+    rescorer: Tracker | None = None
+    """The tracker of the output boxes (``tracking.rescoring``; None when off). It follows the stream's tracker:
+    reset at the same clip starts, stepped in the same world frame."""
     missing_images: int = 0
     """Frames given without an image that streamed on with a black one (``data.stream_missing_image: black``)."""
 
@@ -229,7 +221,7 @@ class M3Detector(nn.Module):
         """Forget the stream: the next :meth:`step` starts a clip (empty bank, fresh tracker). Call it after
         changing the weights: a stream assumes them frozen."""
         tracking = self.cfg.tracking
-        rescorer = ClipTracker(self.cfg, output_tracking(tracking)) if tracking.rescoring.enabled else None
+        rescorer = Tracker(output_tracking(tracking), fg_grid(self.cfg)) if tracking.rescoring.enabled else None
         self._stream = _Stream(Pipeline(self.cfg, train=False), ClipTracker(self.cfg), MemoryBank.from_config(self.cfg),
                                self.shares_head(), rescorer)
 
@@ -272,6 +264,8 @@ class M3Detector(nn.Module):
         with t("tracker"):
             if st.tracker.begins_clip(frame):
                 st.bank.reset()
+                if st.rescorer is not None:
+                    st.rescorer.reset()
             tracks = st.tracker.step(frame, output.detections)
         with t("memory bank"):
             encoder = self.stage2.radar_encoder  # its pillar map of a frame is computed once, as the frame enters
@@ -322,7 +316,8 @@ class M3Detector(nn.Module):
         """``dets`` rescored by ``tracking.rescoring`` from their output tracks' pasts. Control (c) rescores each box
         with the past of another box of the frame (a seeded random cycle over them)."""
         st = self._stream
-        out = st.rescorer.track(frame, dets, pose=st.tracker.output.pose)  # one ego-motion estimate a frame
+        # the stream tracker's pose of the frame: one ego-motion estimate a frame
+        out = st.rescorer.step(tracker_detections(dets), frame.time, st.tracker.output.pose)
         history_of = None
         if self.cfg.model.stage2.control_shuffle_history and len(dets) >= 2:
             from m3det.engine.stage2_data import history_cycle, shuffle_generator
