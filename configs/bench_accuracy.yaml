@@ -1,7 +1,8 @@
 # `m3det bench accuracy`: the long accuracy benchmark (hours on a CPU; run it in the background, not in CI).
-# VoD layout: each stage-1 detector, then the stage-2 controls table of configs/ablations.yaml (stage 1, (a) stage 1
-# trained on, (b) n = 1, (c) shuffled history, stage 2) over `seeds` seeds, mean +- std. TJ4D layout: stage 1 and
-# stage 2 on synthetic TJ4DRadSet-layout data, scored with the TJ4D protocol (the paper's Table III layout).
+# VoD layout: on each synthetic world of `worlds`, each stage-1 detector, then the stage-2 controls table of
+# configs/ablations.yaml (stage 1, (a) stage 1 trained on, (b) n = 1, (c) shuffled history, stage 2) over `seeds`
+# seeds, mean +- std; then each row's gain over its world's stage 1, pooled over worlds x seeds. TJ4D layout: stage 1
+# and stage 2 on synthetic TJ4DRadSet-layout data, scored with the TJ4D protocol (the paper's Table III layout).
 seeds: 5
 # both layouts' stage-2 recipe (docs/BENCHMARKS.md "Stage 2 vs stage 1"): the synthetic preset's own values, restated
 # so that the benchmark keeps its recipe if the preset changes, and so that the TJ4D part runs it too (tj4d.yaml
@@ -17,7 +18,11 @@ stage2_recipe:
   - cache.full_maps=true             # stage 2 trains without a stage-1 forward per sample
 vod:
   preset: synthetic
-  synth: {clips: 12, frames: 80}
+  synth: {clips: 12, frames: 80}     # each world's data (`m3det synth`'s config, its seed aside)
+  # two synthetic worlds (`m3det synth --seed W`), each with its own data and stage 1: on one world's 3 validation
+  # clips the gains moved by 2-3 mAP against another's (docs/BENCHMARKS.md, session 16), so the targets are judged
+  # over worlds x seeds; world 0 is the one-world benchmark of sessions 2-16 (same folders)
+  worlds: [0, 1]
   detectors: [camera_radar, radar_only]
   overrides:
     - training.num_threads=1
@@ -27,6 +32,7 @@ tj4d:
   preset: tj4d
   # TJ4DRadSet's protocol has no pixel-height filter, so the small 640 x 400 PNG suffices (PNGs decode in full)
   synth: {clips: 12, frames: 80, layout: tj4d, image_width: 640, image_height: 400}
+  worlds: [0]                        # one world: its Table III layout is a figure for scale, not a target
   overrides:                         # the synthetic preset's small model on TJ4D's range, classes and anchors
     - training.num_threads=1
     - training.val_split=test          # the synthetic TJ4D layout holds its clips out as `test`, like TJ4DRadSet

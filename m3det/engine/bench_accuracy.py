@@ -9,7 +9,13 @@ What it runs is ``configs/bench_accuracy.yaml`` (``--config FILE``; ``--set key=
 2. TJ4D layout: synthetic TJ4DRadSet-layout data, stage 1 and stage 2 (``seeds`` seeds), scored with the TJ4D
    protocol: 3D and BEV AP per class including Truck (the paper's Table III layout).
 
-Every step continues an interrupted benchmark (finished runs are re-scored, not retrained).
+Each layout runs on every synthetic world of its ``worlds`` list (``m3det synth --seed W``: another world of
+clips, with its own stage 1), and :func:`over_worlds` pools the rows' gains over their world's stage 1 across worlds
+x seeds: a gain measured on one world's three validation clips moved by 2-3 mAP on another (docs/BENCHMARKS.md,
+"Stage 2 vs stage 1", session 16), so a target is judged over worlds, not over training seeds only.
+
+Every step continues an interrupted benchmark (finished runs are re-scored, not retrained); world 0 keeps the
+folder names of a one-world benchmark (:func:`world_dir`), so a longer ``worlds`` list continues an older one.
 """
 
 from __future__ import annotations
@@ -19,11 +25,12 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from m3det.errors import ConfigError
 
-__all__ = ["AccuracyConfig", "load_accuracy_config", "run_accuracy", "tj4d_table"]
+__all__ = ["AccuracyConfig", "load_accuracy_config", "run_accuracy", "tj4d_table", "world_dir", "over_worlds",
+           "format_over_worlds"]
 
 HELP = "the long accuracy benchmark: both stage-1 detectors with and without stage 2 and the controls over seeds, " \
        "and a TJ4D-layout run (Table III layout)"
@@ -36,8 +43,25 @@ class _Strict(BaseModel):
 class LayoutRun(_Strict):
     preset: str
     synth: dict[str, Any] = Field(default_factory=dict)
+    """The synthetic data's settings (``m3det synth``'s config) but its seed, which ``worlds`` gives."""
+    worlds: list[int] = Field(default_factory=lambda: [0], min_length=1)
+    """The synthetic seeds of the worlds the layout's tables run on, each with its own data and stage 1."""
     detectors: list[str] = Field(default_factory=lambda: ["camera_radar"])
     overrides: list[str] = Field(default_factory=list)
+
+    @field_validator("synth")
+    @classmethod
+    def _no_seed(cls, synth: dict[str, Any]) -> dict[str, Any]:
+        if "seed" in synth:
+            raise ValueError("the data's seed is set by the layout's `worlds` list, not by synth.seed")
+        return synth
+
+    @field_validator("worlds")
+    @classmethod
+    def _distinct(cls, worlds: list[int]) -> list[int]:
+        if min(worlds) < 0 or len(set(worlds)) != len(worlds):
+            raise ValueError(f"expected distinct non-negative synthetic seeds, got {worlds}")
+        return worlds
 
 
 class AccuracyConfig(_Strict):
@@ -87,13 +111,19 @@ def _check_runs(acc: AccuracyConfig, path: Path) -> None:
             raise ConfigError(f"{path}: {name}.overrides{what}: {exc}") from None
 
 
-def _data(root: Path, synth: dict, seed: int = 0) -> Path:
+def world_dir(out: Path, name: str, world: int) -> Path:
+    """``OUT/name`` for world 0 (the folder a one-world benchmark used, so a longer ``worlds`` list continues it),
+    ``OUT/name_w<world>`` for the others."""
+    return out / (name if world == 0 else f"{name}_w{world}")
+
+
+def _data(root: Path, synth: dict, seed: int) -> Path:
     from m3det.data.synthetic.config import load_synth_config
     from m3det.data.synthetic.generate import generate
 
     if (root / "clips.json").is_file():
         return root
-    generate(load_synth_config({"seed": seed, **synth}, source="bench accuracy synth"), root, workers=2,
+    generate(load_synth_config({**synth, "seed": seed}, source="bench accuracy synth"), root, workers=2,
              overwrite=True)
     return root
 
@@ -137,43 +167,128 @@ def tj4d_table(rows: dict[str, list[dict]], classes: list[str]) -> str:
     return "\n".join(lines)
 
 
+def over_worlds(reports: dict[int, Any]) -> dict:
+    """One table's rows over several worlds (``{world: AblationReport}``, each of the same table): each trained run's
+    gain over its own world's stage 1, pooled over worlds x seeds (mean +- std, per region), and the table's
+    reference row (stage 2) against each other row by :func:`~m3det.engine.ablate.margin` on those pooled gains
+    (entire area). Within a world the stage 1 cancels between two rows; across worlds the spread of the gains counts
+    in the std, so the rule is stricter than on one world.
+
+    Returns ``{"worlds": [w, ...], "rows": {name: {region: {"mean", "std", "n"}}}, "reference": name,
+    "controls": {name: {"margin", "needed", "beats"}}}`` (``needed``/``beats`` None with one run: undecidable).
+    """
+    from m3det.engine.ablate import margin, mean_std
+
+    first = next(iter(reports.values()))
+    regions = ["eaa", "roi"] if first.protocol == "vod" else ["eaa"]
+    gains: dict[str, dict[str, list[float]]] = {}
+    for report in reports.values():
+        base = next(r for r in report.results if r.variant.kind == "stage1")
+        for r in report.results:
+            for reg in regions:
+                b = mean_std(base.values(reg))[0]
+                gains.setdefault(r.variant.name, {}).setdefault(reg, []).extend(v - b for v in r.values(reg))
+    rows = {name: {reg: dict(zip(("mean", "std"), mean_std(v)), n=len(v)) for reg, v in by_region.items()}
+            for name, by_region in gains.items()}
+    ref = first.table.reference
+    controls = {}
+    if ref is not None:
+        for name, by_region in gains.items():
+            if name != ref:
+                m, needed = margin(gains[ref]["eaa"], by_region["eaa"])
+                controls[name] = {"margin": m, "needed": needed, "beats": None if needed is None else m > needed}
+    return {"worlds": list(reports), "rows": rows, "reference": ref, "controls": controls}
+
+
+def format_over_worlds(summary: dict, table: Any) -> str:
+    """:func:`over_worlds`'s figures as markdown: a gain table (rows named by ``table``'s marks) and the verdicts."""
+    from m3det.engine.ablate import GAIN_STDS
+
+    marks = {v.name: ", ".join(str(m) for m in v.marks if not isinstance(m, bool)) or v.name for v in table.variants}
+    regions = [reg for reg in ("eaa", "roi") if reg in next(iter(summary["rows"].values()))]
+    worlds = ", ".join(str(w) for w in summary["worlds"])
+    lines = [f"**Gain over each world's stage 1 (3D mAP points), mean ± std over worlds × seeds; worlds {worlds}**",
+             "", "| Model | " + " | ".join(f"gain {reg.upper() if reg == 'eaa' else 'RoI'}" for reg in regions)
+             + " | runs |", "|" + "---|" * (len(regions) + 2)]
+    for name, row in summary["rows"].items():
+        cells = [f"{row[reg]['mean']:+.2f}" + ("" if row[reg]["std"] is None else f" ± {row[reg]['std']:.2f}")
+                 for reg in regions]
+        lines.append(f"| {marks[name]} | " + " | ".join(cells) + f" | {row[regions[0]]['n']} |")
+    if summary["controls"]:
+        lines.append("")
+    for name, c in summary["controls"].items():
+        word = "undecided (needs at least 2 runs)" if c["beats"] is None else \
+            f"{'a gain' if c['beats'] else 'no gain'} (needs > {c['needed']:.2f}: {GAIN_STDS:g} std of the difference)"
+        lines.append(f"- {summary['reference']} vs {name}: {c['margin']:+.2f} mAP_EAA over worlds: {word}")
+    return "\n".join(lines)
+
+
+def _tj4d_rows(report: Any, out: Path, ds, cfg) -> dict[str, list[dict]]:
+    """The Table III rows of one TJ4D world's run (``out``): every result re-scored with the TJ4D protocol."""
+    from m3det.engine.ablate import tracked_detections_dir
+    from m3det.engine.run_dir import RunDir
+
+    by_name = {r.variant.name: r for r in report.results}
+    return {"Stage 1": [_rescore(out / "stage1_val_detections", ds, cfg)],
+            "Stage 1 + track continuation": [_rescore(tracked_detections_dir(out, "stage1_tracked"), ds, cfg)],
+            "Stage 1 + M3": [_rescore(RunDir(Path(d)).val_detections, ds, cfg) for d in by_name["stage2"].run_dirs]}
+
+
 def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None, progress: bool = True,
                  jobs: int = 1) -> dict:
-    """Run the benchmark into ``out``; returns the figures (also ``out/accuracy.json``) with ``markdown``.
+    """Run the benchmark into ``out``; returns the figures (also ``out/accuracy.json``) with ``markdown``:
+    ``{"seeds", "vod": {detector: {"worlds": {w: table}, "over_worlds": ...}}, "tj4d": {"worlds": {w: {"rows",
+    "ablation"}}, "rows": the Table III rows pooled over worlds, "over_worlds": ...} or None}``.
     ``jobs``: trained runs at a time (:func:`m3det.engine.ablate.run_ablation`)."""
     from m3det.config import load as load_config
     from m3det.data.registry import open_dataset
-    from m3det.engine.ablate import format_table, load_tables, run_ablation, tracked_detections_dir
-    from m3det.engine.run_dir import RunDir
+    from m3det.engine.ablate import format_table, load_tables, run_ablation
     from m3det.io import atomic_write_json, atomic_write_text
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     figures: dict = {"seeds": acc.seeds, "vod": {}, "tj4d": None}
     md = ["# m3det bench accuracy", ""]
+
+    def heading(layout: LayoutRun, w: int) -> list[str]:
+        return [f"### World {w} (`m3det synth --seed {w}`)", ""] if len(layout.worlds) > 1 else []
+
     controls = load_tables()["controls"]
-    data = _data(out / "data_vod", acc.vod.synth)
+    vod_data = {w: _data(world_dir(out, "data_vod", w), acc.vod.synth, w) for w in acc.vod.worlds}
     for det in acc.vod.detectors:
         sets = [*acc.sets(acc.vod), f"model.detector={det}"]
-        report = run_ablation("controls", controls, data, out / f"vod_{det}", config=acc.vod.preset, overrides=sets,
-                              seeds=acc.seeds, device=device, progress=progress, jobs=jobs)
-        figures["vod"][det] = report.as_dict()
-        md += [f"## VoD layout, stage 1 = {det}", "", format_table(report), ""]
+        reports = {w: run_ablation("controls", controls, data, world_dir(out, f"vod_{det}", w),
+                                   config=acc.vod.preset, overrides=sets, seeds=acc.seeds, device=device,
+                                   progress=progress, jobs=jobs) for w, data in vod_data.items()}
+        summary = over_worlds(reports)
+        figures["vod"][det] = {"worlds": {str(w): r.as_dict() for w, r in reports.items()}, "over_worlds": summary}
+        md += [f"## VoD layout, stage 1 = {det}", ""]
+        for w, r in reports.items():
+            md += [*heading(acc.vod, w), format_table(r), ""]
+        md += [format_over_worlds(summary, controls), ""]
     if acc.tj4d is not None:
-        data = _data(out / "data_tj4d", acc.tj4d.synth)
         sets = acc.sets(acc.tj4d)
-        report = run_ablation("table3", _stage2_table(acc.seeds), data, out / "tj4d", config=acc.tj4d.preset,
-                              overrides=sets, seeds=acc.seeds, device=device, progress=progress, jobs=jobs)
         cfg = load_config(acc.tj4d.preset, sets)
-        ds = open_dataset(data, cfg, load_images=False)
-        by_name = {r.variant.name: r for r in report.results}
-        rows = {"Stage 1": [_rescore(out / "tj4d" / "stage1_val_detections", ds, cfg)],
-                "Stage 1 + track continuation": [_rescore(tracked_detections_dir(out / "tj4d", "stage1_tracked"),
-                                                          ds, cfg)],
-                "Stage 1 + M3": [_rescore(RunDir(Path(d)).val_detections, ds, cfg)
-                                 for d in by_name["stage2"].run_dirs]}
-        figures["tj4d"] = {"rows": rows, "ablation": report.as_dict()}
-        md += ["## TJ4D layout (Table III layout, TJ4D protocol)", "", tj4d_table(rows, list(cfg.data.classes)), ""]
+        classes = list(cfg.data.classes)
+        table = _stage2_table(acc.seeds)
+        per_world, reports = {}, {}
+        md += ["## TJ4D layout (Table III layout, TJ4D protocol)", ""]
+        for w in acc.tj4d.worlds:
+            data = _data(world_dir(out, "data_tj4d", w), acc.tj4d.synth, w)
+            run_out = world_dir(out, "tj4d", w)
+            reports[w] = run_ablation("table3", table, data, run_out, config=acc.tj4d.preset, overrides=sets,
+                                      seeds=acc.seeds, device=device, progress=progress, jobs=jobs)
+            rows = _tj4d_rows(reports[w], run_out, open_dataset(data, cfg, load_images=False), cfg)
+            per_world[str(w)] = {"rows": rows, "ablation": reports[w].as_dict()}
+            if len(acc.tj4d.worlds) > 1:
+                md += [*heading(acc.tj4d, w), tj4d_table(rows, classes), ""]
+        pooled = {name: [r for world in per_world.values() for r in world["rows"][name]]
+                  for name in next(iter(per_world.values()))["rows"]}
+        summary = over_worlds(reports)
+        figures["tj4d"] = {"worlds": per_world, "rows": pooled, "over_worlds": summary}
+        if len(acc.tj4d.worlds) > 1:
+            md += ["### Over the worlds (each row's runs of every world)", ""]
+        md += [tj4d_table(pooled, classes), "", format_over_worlds(summary, table), ""]
     figures["markdown"] = "\n".join(md)
     atomic_write_text(out / "accuracy.md", figures["markdown"])
     atomic_write_json(out / "accuracy.json", figures)

@@ -11,6 +11,7 @@ def test_shipped_benchmark_runs_validate():
     acc = load_accuracy_config(None)
     assert acc.seeds == 5  # README and BENCHMARKS quote the benchmark's 5 seeds
     assert set(acc.vod.detectors) == {"camera_radar", "radar_only"}
+    assert acc.vod.worlds == [0, 1] and acc.tj4d.worlds == [0]  # BENCHMARKS quotes world 0 and world 1
     cfg = load_config(acc.vod.preset, acc.sets(acc.vod))
     # the recipe BENCHMARKS documents, read back through the config system
     assert (cfg.tracking.birth_score_threshold, cfg.tracking.max_age) == (0.1, 4)
@@ -62,20 +63,89 @@ def test_bad_tj4d_override_is_refused_at_load():
         load_accuracy_config(None, ["tj4d.overrides=[training.lr=-1]"])
 
 
-def test_a_tiny_tj4d_part_runs_end_to_end_with_the_tracker_only_row(tmp_path):
-    """The TJ4D part on a few frames (one training step a stage): its table holds stage 1, stage 1 + track
-    continuation and stage 1 + M3, each scored with the TJ4D protocol (3D and BEV AP per class with Truck)."""
+def test_worlds_must_be_distinct_and_the_seed_is_not_a_synth_key():
+    with pytest.raises(ConfigError, match=r"vod\.worlds: .*distinct non-negative"):
+        load_accuracy_config(None, ["vod.worlds=[0, 1, 0]"])
+    with pytest.raises(ConfigError, match=r"tj4d\.worlds: .*distinct non-negative"):
+        load_accuracy_config(None, ["tj4d.worlds=[-1]"])
+    with pytest.raises(ConfigError, match=r"vod\.synth: .*`worlds`"):
+        load_accuracy_config(None, ["vod.synth={clips: 12, frames: 80, seed: 3}"])
+
+
+def test_world_zero_keeps_a_one_world_benchmarks_folders(tmp_path):
+    from m3det.engine.bench_accuracy import world_dir
+
+    assert world_dir(tmp_path, "vod_camera_radar", 0) == tmp_path / "vod_camera_radar"
+    assert world_dir(tmp_path, "data_vod", 2) == tmp_path / "data_vod_w2"
+
+
+def _report(stage1: float, rows: dict[str, list[float]]):
+    from m3det.engine.ablate import AblationReport, VariantResult, load_tables
+
+    table = load_tables()["controls"]
+    by_name = {v.name: v for v in table.variants}
+    results = [VariantResult(by_name["stage1"], [0], [{"eaa": {"mAP": stage1}, "roi": {"mAP": stage1 + 10}}])]
+    results += [VariantResult(by_name[n], list(range(len(vals))),
+                              [{"eaa": {"mAP": v}, "roi": {"mAP": v + 20}} for v in vals]) for n, vals in rows.items()]
+    return AblationReport("controls", table, results, "s1.pt", "vod")
+
+
+def test_over_worlds_pools_each_runs_gain_over_its_own_worlds_stage1():
+    """Hand-computed: world 0 (stage 1 30) and world 1 (stage 1 34), two seeds a row.
+    stage 2 gains 5, 6 | 3, 4: mean 4.5, sample std sqrt(5/3); (b) gains 1, 2 | 1, 1: mean 1.25, std 0.5;
+    margin 3.25 against 2 * sqrt(5/3 + 1/4) = 2.769 (a gain); (c) gains 3, 4 | 2, 3: margin 1.5 (no gain)."""
+    import math
+
+    from m3det.engine.bench_accuracy import format_over_worlds, over_worlds
+
+    reports = {0: _report(30.0, {"no_history": [31.0, 32.0], "shuffled": [33.0, 34.0], "stage2": [35.0, 36.0]}),
+               1: _report(34.0, {"no_history": [35.0, 35.0], "shuffled": [36.0, 37.0], "stage2": [37.0, 38.0]})}
+    s = over_worlds(reports)
+    assert s["worlds"] == [0, 1] and s["reference"] == "stage2"
+    st2 = s["rows"]["stage2"]["eaa"]
+    assert st2["n"] == 4 and st2["mean"] == pytest.approx(4.5) and st2["std"] == pytest.approx(math.sqrt(5 / 3))
+    # the corridor's gains: each run's RoI (value + 20) over its world's RoI stage 1 (stage 1 + 10)
+    assert s["rows"]["stage2"]["roi"]["mean"] == pytest.approx(14.5)
+    assert s["rows"]["stage1"]["eaa"] == {"mean": 0.0, "std": 0.0, "n": 2}
+    b = s["controls"]["no_history"]
+    assert b["margin"] == pytest.approx(3.25) and b["needed"] == pytest.approx(2 * math.sqrt(5 / 3 + 0.25))
+    assert b["beats"] is True
+    c = s["controls"]["shuffled"]
+    assert c["margin"] == pytest.approx(1.5) and c["beats"] is False
+    assert s["controls"]["stage1"]["margin"] == pytest.approx(4.5) and s["controls"]["stage1"]["beats"] is True
+    md = format_over_worlds(s, reports[0].table)
+    assert "| stage 2 | +4.50 ± 1.29 | +14.50 ± 1.29 | 4 |" in md
+    assert "- stage2 vs shuffled: +1.50 mAP_EAA over worlds: no gain" in md
+
+
+def test_a_tiny_tj4d_part_runs_end_to_end_on_two_worlds(tmp_path):
+    """The TJ4D part on a few frames (one training step a stage) and two synthetic worlds: each world has its own
+    data and stage 1; the Table III rows (stage 1, stage 1 + track continuation, stage 1 + M3, each scored with the
+    TJ4D protocol: 3D and BEV AP per class with Truck) hold one run per world and seed."""
     from m3det.engine.bench_accuracy import run_accuracy
 
     steps = ["training.epochs=1", "training.stage2_epochs=1", "training.max_steps=1", "training.eval_batch_size=1",
              "cache.dtype=float32"]
-    acc = load_accuracy_config(None, ["seeds=1", "vod.detectors=[]",
+    acc = load_accuracy_config(None, ["seeds=1", "vod.detectors=[]", "tj4d.worlds=[0, 3]",
                                       "tj4d.synth={clips: 3, frames: 6, layout: tj4d, image_width: 320, "
                                       "image_height: 200}"])
     acc = acc.model_copy(update={"tj4d": acc.tj4d.model_copy(update={"overrides": [*acc.tj4d.overrides, *steps]})})
-    figs = run_accuracy(acc, tmp_path / "acc", progress=False)
+    out = tmp_path / "acc"
+    figs = run_accuracy(acc, out, progress=False)
     rows = figs["tj4d"]["rows"]
     assert list(rows) == ["Stage 1", "Stage 1 + track continuation", "Stage 1 + M3"]
     for results in rows.values():
-        assert len(results) == 1 and set(results[0]["3d"]) >= {"Car", "Pedestrian", "Cyclist", "Truck", "mAP"}
+        assert len(results) == 2 and all(set(r["3d"]) >= {"Car", "Pedestrian", "Cyclist", "Truck", "mAP"}
+                                          for r in results)
+    assert list(figs["tj4d"]["worlds"]) == ["0", "3"]
+    assert figs["tj4d"]["over_worlds"]["rows"]["stage2"]["eaa"]["n"] == 2
+    for w0, w3 in [("data_tj4d", "data_tj4d_w3"), ("tj4d", "tj4d_w3")]:
+        assert (out / w0).is_dir() and (out / w3).is_dir()
+    assert (out / "tj4d_w3" / "stage1" / "checkpoints" / "best.pt").is_file()  # its own stage 1
+    # another world: the synthetic seed reached the generator (the first frame's labels differ)
+    first = sorted((out / "data_tj4d" / "training" / "label_2").glob("*.txt"))[0].name
+    assert (out / "data_tj4d" / "training" / "label_2" / first).read_text() != \
+        (out / "data_tj4d_w3" / "training" / "label_2" / first).read_text()
+    assert "### World 3 (`m3det synth --seed 3`)" in figs["markdown"]
     assert "| Stage 1 + track continuation |" in figs["markdown"]
+    assert (out / "accuracy.json").is_file()
