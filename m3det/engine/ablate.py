@@ -35,7 +35,7 @@ from m3det.errors import ConfigError, DataError
 from m3det.io import atomic_write_json
 
 __all__ = ["ABLATIONS_FILE", "Variant", "AblationTable", "load_tables", "figures_from_score", "VariantResult",
-           "AblationReport", "run_ablation", "format_table", "mean_std", "margin", "beats", "tracked_detections_dir"]
+           "AblationReport", "run_ablation", "format_table", "mean_std", "gain_needed", "beats", "tracked_detections_dir"]
 
 ABLATIONS_FILE = PRESETS_DIR / "ablations.yaml"
 """The default table definitions."""
@@ -135,10 +135,11 @@ def mean_std(values: Sequence[float]) -> tuple[float, float | None]:
     return m, math.sqrt(sum((v - m) ** 2 for v in values) / (len(values) - 1))
 
 
-def margin(ref: Sequence[float], other: Sequence[float]) -> tuple[float, float | None]:
-    """``(mean(ref) - mean(other), needed)``: ``needed`` is :data:`GAIN_STDS` standard deviations of the difference
-    of the means (the two rows' sample stds combined; a one-value row contributes 0 when it is deterministic, i.e.
-    the stage-1 checkpoint); None when ``ref`` has fewer than two values (no std to judge by)."""
+def gain_needed(ref: Sequence[float], other: Sequence[float]) -> tuple[float, float | None]:
+    """``(mean(ref) - mean(other), needed)``: the gain of ``ref`` over ``other`` and the gain the rule asks,
+    :data:`GAIN_STDS` times ``sqrt(s_ref² + s_other²)`` (the two rows' sample stds combined: the spread of the
+    difference between one run of each; a one-value row contributes 0 when it is deterministic, i.e. the stage-1
+    checkpoint). ``needed`` is None when ``ref`` has fewer than two values (no std to judge by)."""
     m_ref, s_ref = mean_std(ref)
     m_o, s_o = mean_std(other)
     needed = None if s_ref is None else GAIN_STDS * math.sqrt(s_ref ** 2 + (s_o or 0.0) ** 2)
@@ -146,8 +147,8 @@ def margin(ref: Sequence[float], other: Sequence[float]) -> tuple[float, float |
 
 
 def beats(ref: Sequence[float], other: Sequence[float]) -> bool | None:
-    """Whether ``ref`` beats ``other`` by more than the :func:`margin` it needs; None when that is undecidable."""
-    gain, needed = margin(ref, other)
+    """Whether ``ref``'s gain over ``other`` exceeds what :func:`gain_needed` asks; None when undecidable."""
+    gain, needed = gain_needed(ref, other)
     return None if needed is None else gain > needed
 
 

@@ -9,10 +9,11 @@ What it runs is ``configs/bench_accuracy.yaml`` (``--config FILE``; ``--set key=
 2. TJ4D layout: synthetic TJ4DRadSet-layout data, stage 1 and stage 2 (``seeds`` seeds), scored with the TJ4D
    protocol: 3D and BEV AP per class including Truck (the paper's Table III layout).
 
-Each layout runs on every synthetic world of its ``worlds`` list (``m3det synth --seed W``: another world of
-clips, with its own stage 1), and :func:`over_worlds` pools the rows' gains over their world's stage 1 across worlds
-x seeds: a gain measured on one world's three validation clips moved by 2-3 mAP on another (docs/BENCHMARKS.md,
-"Stage 2 vs stage 1", session 16), so a target is judged over worlds, not over training seeds only.
+Each layout runs on every synthetic world of its ``worlds`` list (the synthetic seed: another world of clips, with
+its own data, stage 1 and stage 2), and :func:`over_worlds` pools the rows' gains over their world's stage 1
+across worlds x seeds. Each world's validation split is three clips: scored on another world's validation clips,
+the same checkpoints gained 0.7 (camera + radar) and 2.4 (radar only) mAP less (docs/BENCHMARKS.md, "Stage 2 vs
+stage 1", session 16), so a target is judged over worlds, not over training seeds only.
 
 Every step continues an interrupted benchmark (finished runs are re-scored, not retrained); world 0 keeps the
 folder names of a one-world benchmark (:func:`world_dir`), so a longer ``worlds`` list continues an older one.
@@ -21,6 +22,7 @@ folder names of a one-world benchmark (:func:`world_dir`), so a longer ``worlds`
 from __future__ import annotations
 
 import argparse
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -118,14 +120,32 @@ def world_dir(out: Path, name: str, world: int) -> Path:
 
 
 def _data(root: Path, synth: dict, seed: int) -> Path:
+    """The world's data in ``root``, generated unless it is there, under a lock: two benchmark processes on one
+    ``--out`` (one per detector) would otherwise both generate, and the second one's rename would delete the
+    folder the first already trains on."""
     from m3det.data.synthetic.config import load_synth_config
     from m3det.data.synthetic.generate import generate
 
-    if (root / "clips.json").is_file():
-        return root
-    generate(load_synth_config({**synth, "seed": seed}, source="bench accuracy synth"), root, workers=2,
-             overwrite=True)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    with _exclusive(root.parent / f".{root.name}.lock"):
+        if not (root / "clips.json").is_file():
+            generate(load_synth_config({**synth, "seed": seed}, source="bench accuracy synth"), root, workers=2,
+                     overwrite=True)
     return root
+
+
+@contextmanager
+def _exclusive(path: Path):
+    """An exclusive ``flock`` on ``path`` for the block; none where the platform has no ``fcntl`` (Windows: run one
+    benchmark process per ``--out`` there). The lock goes with the file's closing, a crash included."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    with open(path, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
 
 
 def _stage2_table(seeds: int):
@@ -151,7 +171,8 @@ def _rescore(det_dir: Path, ds, cfg) -> dict:
 
 
 def tj4d_table(rows: dict[str, list[dict]], classes: list[str]) -> str:
-    """Table III layout: 3D and BEV AP per class and mAP (mean +- std over the seeds of each row)."""
+    """Table III layout: 3D and BEV AP per class and mAP (mean +- std over each row's runs: its seeds, on one or
+    several worlds)."""
     from m3det.engine.ablate import mean_std
 
     cols = [*classes, "mAP"]
@@ -168,16 +189,18 @@ def tj4d_table(rows: dict[str, list[dict]], classes: list[str]) -> str:
 
 
 def over_worlds(reports: dict[int, Any]) -> dict:
-    """One table's rows over several worlds (``{world: AblationReport}``, each of the same table): each trained run's
-    gain over its own world's stage 1, pooled over worlds x seeds (mean +- std, per region), and the table's
-    reference row (stage 2) against each other row by :func:`~m3det.engine.ablate.margin` on those pooled gains
-    (entire area). Within a world the stage 1 cancels between two rows; across worlds the spread of the gains counts
-    in the std, so the rule is stricter than on one world.
+    """One table's rows over several worlds (``{world: AblationReport}``, each of the same table): each run's gain
+    over its own world's stage 1, pooled over worlds x seeds (mean +- std, per region), and the table's reference
+    row (stage 2) against each other row by :func:`~m3det.engine.ablate.gain_needed` on those pooled gains (entire
+    area; the TJ4D protocol's one region). Within a world a row's gain and the reference's share their stage 1;
+    across worlds the spread of the gains counts in the std. This is not stricter than each world's own verdicts
+    (a large gain on one world can carry a control another world fails on): the per-world tables stay beside it.
 
-    Returns ``{"worlds": [w, ...], "rows": {name: {region: {"mean", "std", "n"}}}, "reference": name,
-    "controls": {name: {"margin", "needed", "beats"}}}`` (``needed``/``beats`` None with one run: undecidable).
+    Returns ``{"worlds": [w, ...] (ints), "protocol", "rows": {name: {region: {"mean", "std", "n"}}}, "reference":
+    name or None, "controls": {name: {"gain", "needed", "excess", "beats"}}}`` (``needed``, ``excess`` and
+    ``beats`` None with one reference run: undecidable).
     """
-    from m3det.engine.ablate import margin, mean_std
+    from m3det.engine.ablate import gain_needed, mean_std
 
     first = next(iter(reports.values()))
     regions = ["eaa", "roi"] if first.protocol == "vod" else ["eaa"]
@@ -195,31 +218,39 @@ def over_worlds(reports: dict[int, Any]) -> dict:
     if ref is not None:
         for name, by_region in gains.items():
             if name != ref:
-                m, needed = margin(gains[ref]["eaa"], by_region["eaa"])
-                controls[name] = {"margin": m, "needed": needed, "beats": None if needed is None else m > needed}
-    return {"worlds": list(reports), "rows": rows, "reference": ref, "controls": controls}
+                gain, needed = gain_needed(gains[ref]["eaa"], by_region["eaa"])
+                controls[name] = {"gain": gain, "needed": needed,
+                                  "excess": None if needed is None else gain - needed,
+                                  "beats": None if needed is None else gain > needed}
+    return {"worlds": list(reports), "protocol": first.protocol, "rows": rows, "reference": ref,
+            "controls": controls}
 
 
 def format_over_worlds(summary: dict, table: Any) -> str:
-    """:func:`over_worlds`'s figures as markdown: a gain table (rows named by ``table``'s marks) and the verdicts."""
+    """:func:`over_worlds`'s figures as markdown: a gain table (rows named by ``table``'s marks) and, over several
+    worlds, the verdicts (one world's own table prints them already)."""
     from m3det.engine.ablate import GAIN_STDS
 
     marks = {v.name: ", ".join(str(m) for m in v.marks if not isinstance(m, bool)) or v.name for v in table.variants}
-    regions = [reg for reg in ("eaa", "roi") if reg in next(iter(summary["rows"].values()))]
-    worlds = ", ".join(str(w) for w in summary["worlds"])
-    lines = [f"**Gain over each world's stage 1 (3D mAP points), mean ± std over worlds × seeds; worlds {worlds}**",
-             "", "| Model | " + " | ".join(f"gain {reg.upper() if reg == 'eaa' else 'RoI'}" for reg in regions)
-             + " | runs |", "|" + "---|" * (len(regions) + 2)]
+    vod = summary["protocol"] == "vod"
+    regions = ["eaa", "roi"] if vod else ["eaa"]
+    names = {"eaa": "EAA" if vod else "3D mAP", "roi": "RoI"}
+    several = len(summary["worlds"]) > 1
+    over = f", mean ± std over worlds × seeds (worlds {', '.join(map(str, summary['worlds']))})" if several else \
+        ", mean ± std over seeds"
+    lines = [f"**Gain over each world's stage 1 (3D mAP points){over}**", "",
+             "| Model | " + " | ".join(f"gain {names[reg]}" for reg in regions) + " | runs |",
+             "|" + "---|" * (len(regions) + 2)]
     for name, row in summary["rows"].items():
         cells = [f"{row[reg]['mean']:+.2f}" + ("" if row[reg]["std"] is None else f" ± {row[reg]['std']:.2f}")
                  for reg in regions]
-        lines.append(f"| {marks[name]} | " + " | ".join(cells) + f" | {row[regions[0]]['n']} |")
-    if summary["controls"]:
+        lines.append(f"| {marks[name]} | " + " | ".join(cells) + f" | {row['eaa']['n']} |")
+    if several and summary["controls"]:
         lines.append("")
-    for name, c in summary["controls"].items():
-        word = "undecided (needs at least 2 runs)" if c["beats"] is None else \
-            f"{'a gain' if c['beats'] else 'no gain'} (needs > {c['needed']:.2f}: {GAIN_STDS:g} std of the difference)"
-        lines.append(f"- {summary['reference']} vs {name}: {c['margin']:+.2f} mAP_EAA over worlds: {word}")
+        for name, c in summary["controls"].items():
+            word = "undecided (needs at least 2 runs)" if c["beats"] is None else \
+                f"{'a gain' if c['beats'] else 'no gain'} (needs > {c['needed']:.2f}: {GAIN_STDS:g} std)"
+            lines.append(f"- {summary['reference']} vs {name}: {c['gain']:+.2f} {names['eaa']} over worlds: {word}")
     return "\n".join(lines)
 
 
@@ -237,8 +268,10 @@ def _tj4d_rows(report: Any, out: Path, ds, cfg) -> dict[str, list[dict]]:
 def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None, progress: bool = True,
                  jobs: int = 1) -> dict:
     """Run the benchmark into ``out``; returns the figures (also ``out/accuracy.json``) with ``markdown``:
-    ``{"seeds", "vod": {detector: {"worlds": {w: table}, "over_worlds": ...}}, "tj4d": {"worlds": {w: {"rows",
-    "ablation"}}, "rows": the Table III rows pooled over worlds, "over_worlds": ...} or None}``.
+    ``{"seeds", "vod": {detector: {"worlds": {"w": {"ablation"}}, "over_worlds"}}, "tj4d": {"worlds": {"w":
+    {"ablation", "rows"}}, "rows", "over_worlds"} or None}``: ``ablation`` a world's controls table
+    (:meth:`~m3det.engine.ablate.AblationReport.as_dict`), ``rows`` the Table III rows (TJ4D protocol; at the top,
+    pooled over the worlds), ``over_worlds`` :func:`over_worlds`'s summary; world keys are strings (JSON).
     ``jobs``: trained runs at a time (:func:`m3det.engine.ablate.run_ablation`)."""
     from m3det.config import load as load_config
     from m3det.data.registry import open_dataset
@@ -251,7 +284,10 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
     md = ["# m3det bench accuracy", ""]
 
     def heading(layout: LayoutRun, w: int) -> list[str]:
-        return [f"### World {w} (`m3det synth --seed {w}`)", ""] if len(layout.worlds) > 1 else []
+        return [f"### World {w} (synthetic seed {w})", ""] if len(layout.worlds) > 1 else []
+
+    def pooled_heading(layout: LayoutRun) -> list[str]:
+        return ["### Over the worlds (each row's runs of every world)", ""] if len(layout.worlds) > 1 else []
 
     controls = load_tables()["controls"]
     vod_data = {w: _data(world_dir(out, "data_vod", w), acc.vod.synth, w) for w in acc.vod.worlds}
@@ -261,11 +297,12 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
                                    config=acc.vod.preset, overrides=sets, seeds=acc.seeds, device=device,
                                    progress=progress, jobs=jobs) for w, data in vod_data.items()}
         summary = over_worlds(reports)
-        figures["vod"][det] = {"worlds": {str(w): r.as_dict() for w, r in reports.items()}, "over_worlds": summary}
+        figures["vod"][det] = {"worlds": {str(w): {"ablation": r.as_dict()} for w, r in reports.items()},
+                               "over_worlds": summary}
         md += [f"## VoD layout, stage 1 = {det}", ""]
         for w, r in reports.items():
             md += [*heading(acc.vod, w), format_table(r), ""]
-        md += [format_over_worlds(summary, controls), ""]
+        md += [*pooled_heading(acc.vod), format_over_worlds(summary, controls), ""]
     if acc.tj4d is not None:
         sets = acc.sets(acc.tj4d)
         cfg = load_config(acc.tj4d.preset, sets)
@@ -279,16 +316,14 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
             reports[w] = run_ablation("table3", table, data, run_out, config=acc.tj4d.preset, overrides=sets,
                                       seeds=acc.seeds, device=device, progress=progress, jobs=jobs)
             rows = _tj4d_rows(reports[w], run_out, open_dataset(data, cfg, load_images=False), cfg)
-            per_world[str(w)] = {"rows": rows, "ablation": reports[w].as_dict()}
+            per_world[str(w)] = {"ablation": reports[w].as_dict(), "rows": rows}
             if len(acc.tj4d.worlds) > 1:
                 md += [*heading(acc.tj4d, w), tj4d_table(rows, classes), ""]
         pooled = {name: [r for world in per_world.values() for r in world["rows"][name]]
                   for name in next(iter(per_world.values()))["rows"]}
         summary = over_worlds(reports)
         figures["tj4d"] = {"worlds": per_world, "rows": pooled, "over_worlds": summary}
-        if len(acc.tj4d.worlds) > 1:
-            md += ["### Over the worlds (each row's runs of every world)", ""]
-        md += [tj4d_table(pooled, classes), "", format_over_worlds(summary, table), ""]
+        md += [*pooled_heading(acc.tj4d), tj4d_table(pooled, classes), "", format_over_worlds(summary, table), ""]
     figures["markdown"] = "\n".join(md)
     atomic_write_text(out / "accuracy.md", figures["markdown"])
     atomic_write_json(out / "accuracy.json", figures)

@@ -1,5 +1,7 @@
 """configs/bench_accuracy.yaml: the shipped benchmark validates, and a bad run config is refused before any work."""
 
+import json
+
 import pytest
 
 from m3det.config import load as load_config
@@ -11,7 +13,7 @@ def test_shipped_benchmark_runs_validate():
     acc = load_accuracy_config(None)
     assert acc.seeds == 5  # README and BENCHMARKS quote the benchmark's 5 seeds
     assert set(acc.vod.detectors) == {"camera_radar", "radar_only"}
-    assert acc.vod.worlds == [0, 1] and acc.tj4d.worlds == [0]  # BENCHMARKS quotes world 0 and world 1
+    assert acc.vod.worlds == [0, 1] and acc.tj4d.worlds == [0]  # README and BENCHMARKS name both worlds
     cfg = load_config(acc.vod.preset, acc.sets(acc.vod))
     # the recipe BENCHMARKS documents, read back through the config system
     assert (cfg.tracking.birth_score_threshold, cfg.tracking.max_age) == (0.1, 4)
@@ -79,43 +81,74 @@ def test_world_zero_keeps_a_one_world_benchmarks_folders(tmp_path):
     assert world_dir(tmp_path, "data_vod", 2) == tmp_path / "data_vod_w2"
 
 
-def _report(stage1: float, rows: dict[str, list[float]]):
+def _report(stage1: float, rows: dict[str, list[float]], table=None, protocol: str = "vod"):
+    """A finished table's report from figures: every row's EAA mAP as given, its RoI mAP 20 above (stage 1's 10
+    above); ``table`` defaults to the controls table."""
     from m3det.engine.ablate import AblationReport, VariantResult, load_tables
 
-    table = load_tables()["controls"]
+    table = table or load_tables()["controls"]
     by_name = {v.name: v for v in table.variants}
-    results = [VariantResult(by_name["stage1"], [0], [{"eaa": {"mAP": stage1}, "roi": {"mAP": stage1 + 10}}])]
-    results += [VariantResult(by_name[n], list(range(len(vals))),
-                              [{"eaa": {"mAP": v}, "roi": {"mAP": v + 20}} for v in vals]) for n, vals in rows.items()]
-    return AblationReport("controls", table, results, "s1.pt", "vod")
+
+    def figs(v: float, roi: float) -> dict:
+        return {"eaa": {"mAP": v}, "roi": {"mAP": v + roi}} if protocol == "vod" else {"eaa": {"mAP": v}}
+
+    results = [VariantResult(by_name["stage1"], [0], [figs(stage1, 10)])]
+    results += [VariantResult(by_name[n], list(range(len(vals))), [figs(v, 20) for v in vals])
+                for n, vals in rows.items()]
+    return AblationReport("controls", table, results, "s1.pt", protocol)
 
 
 def test_over_worlds_pools_each_runs_gain_over_its_own_worlds_stage1():
     """Hand-computed: world 0 (stage 1 30) and world 1 (stage 1 34), two seeds a row.
-    stage 2 gains 5, 6 | 3, 4: mean 4.5, sample std sqrt(5/3); (b) gains 1, 2 | 1, 1: mean 1.25, std 0.5;
-    margin 3.25 against 2 * sqrt(5/3 + 1/4) = 2.769 (a gain); (c) gains 3, 4 | 2, 3: margin 1.5 (no gain)."""
+    stage 2 gains 5, 6 | 3, 5: mean 4.75, sample std sqrt(19/12); (b) gains 1, 2 | 1, 1: mean 1.25, std 0.5:
+    gain 3.5 against 2 * sqrt(19/12 + 1/4) (a gain); (c) gains 3, 4 | 2, 3: mean 3, std sqrt(2/3): gain 1.75 against
+    2 * sqrt(19/12 + 8/12) = 3 (no gain). (Gains over one stage 1 pooled over the worlds, 32, would give stage 2
+    3, 4, 5, 7 and (b) -1, 0, 3, 3: other stds.)"""
     import math
 
     from m3det.engine.bench_accuracy import format_over_worlds, over_worlds
 
     reports = {0: _report(30.0, {"no_history": [31.0, 32.0], "shuffled": [33.0, 34.0], "stage2": [35.0, 36.0]}),
-               1: _report(34.0, {"no_history": [35.0, 35.0], "shuffled": [36.0, 37.0], "stage2": [37.0, 38.0]})}
+               1: _report(34.0, {"no_history": [35.0, 35.0], "shuffled": [36.0, 37.0], "stage2": [37.0, 39.0]})}
     s = over_worlds(reports)
-    assert s["worlds"] == [0, 1] and s["reference"] == "stage2"
+    assert s["worlds"] == [0, 1] and s["reference"] == "stage2" and s["protocol"] == "vod"
     st2 = s["rows"]["stage2"]["eaa"]
-    assert st2["n"] == 4 and st2["mean"] == pytest.approx(4.5) and st2["std"] == pytest.approx(math.sqrt(5 / 3))
+    assert st2["n"] == 4 and st2["mean"] == pytest.approx(4.75) and st2["std"] == pytest.approx(math.sqrt(19 / 12))
+    nh = s["rows"]["no_history"]["eaa"]
+    assert nh["mean"] == pytest.approx(1.25) and nh["std"] == pytest.approx(0.5)
     # the corridor's gains: each run's RoI (value + 20) over its world's RoI stage 1 (stage 1 + 10)
-    assert s["rows"]["stage2"]["roi"]["mean"] == pytest.approx(14.5)
+    assert s["rows"]["stage2"]["roi"]["mean"] == pytest.approx(14.75)
     assert s["rows"]["stage1"]["eaa"] == {"mean": 0.0, "std": 0.0, "n": 2}
     b = s["controls"]["no_history"]
-    assert b["margin"] == pytest.approx(3.25) and b["needed"] == pytest.approx(2 * math.sqrt(5 / 3 + 0.25))
-    assert b["beats"] is True
+    assert b["gain"] == pytest.approx(3.5) and b["needed"] == pytest.approx(2 * math.sqrt(19 / 12 + 0.25))
+    assert b["excess"] == pytest.approx(3.5 - b["needed"]) and b["beats"] is True
     c = s["controls"]["shuffled"]
-    assert c["margin"] == pytest.approx(1.5) and c["beats"] is False
-    assert s["controls"]["stage1"]["margin"] == pytest.approx(4.5) and s["controls"]["stage1"]["beats"] is True
-    md = format_over_worlds(s, reports[0].table)
-    assert "| stage 2 | +4.50 ± 1.29 | +14.50 ± 1.29 | 4 |" in md
-    assert "- stage2 vs shuffled: +1.50 mAP_EAA over worlds: no gain" in md
+    assert c["gain"] == pytest.approx(1.75) and c["needed"] == pytest.approx(3.0) and c["beats"] is False
+    assert s["controls"]["stage1"]["gain"] == pytest.approx(4.75) and s["controls"]["stage1"]["beats"] is True
+    md = format_over_worlds(s, reports[0].table).splitlines()
+    assert md[0] == "**Gain over each world's stage 1 (3D mAP points), mean ± std over worlds × seeds (worlds 0, 1)**"
+    assert md[2:4] == ["| Model | gain EAA | gain RoI | runs |", "|---|---|---|---|"]
+    assert "| stage 2 | +4.75 ± 1.26 | +14.75 ± 1.26 | 4 |" in md
+    assert "- stage2 vs shuffled: +1.75 EAA over worlds: no gain (needs > 3.00: 2 std)" in md
+
+
+def test_over_one_world_and_the_tj4d_protocol():
+    """One world: the gains alone (its own table prints the verdicts); the TJ4D protocol has one region (its 3D
+    mAP) and the Table III table no reference row, so no verdicts."""
+    from m3det.engine.bench_accuracy import _stage2_table, format_over_worlds, over_worlds
+
+    one = {0: _report(30.0, {"no_history": [31.0, 33.0], "stage2": [35.0, 36.0]})}
+    md = format_over_worlds(over_worlds(one), one[0].table)
+    assert "over seeds**" in md and "over worlds" not in md and "- stage2 vs" not in md
+    table = _stage2_table(2)
+    tj = {0: _report(20.0, {"stage1_tracked": [21.0], "stage2": [24.0, 26.0]}, table, "tj4d"),
+          2: _report(22.0, {"stage1_tracked": [22.5], "stage2": [25.0, 26.0]}, table, "tj4d")}
+    s = over_worlds(tj)
+    assert s["controls"] == {} and set(s["rows"]["stage2"]) == {"eaa"}
+    assert s["rows"]["stage2"]["eaa"]["mean"] == pytest.approx((4 + 6 + 3 + 4) / 4)
+    assert s["rows"]["stage1_tracked"]["eaa"]["mean"] == pytest.approx(0.75)
+    lines = format_over_worlds(s, table).splitlines()
+    assert lines[2] == "| Model | gain 3D mAP | runs |" and "| stage 1 + M3 | +4.25 ± 1.26 | 4 |" in lines
 
 
 def test_a_tiny_tj4d_part_runs_end_to_end_on_two_worlds(tmp_path):
@@ -141,11 +174,15 @@ def test_a_tiny_tj4d_part_runs_end_to_end_on_two_worlds(tmp_path):
     assert figs["tj4d"]["over_worlds"]["rows"]["stage2"]["eaa"]["n"] == 2
     for w0, w3 in [("data_tj4d", "data_tj4d_w3"), ("tj4d", "tj4d_w3")]:
         assert (out / w0).is_dir() and (out / w3).is_dir()
-    assert (out / "tj4d_w3" / "stage1" / "checkpoints" / "best.pt").is_file()  # its own stage 1
+    # each world's own stage 1, trained on its own data
+    assert (out / "tj4d_w3" / "stage1" / "checkpoints" / "best.pt").is_file()
+    for run_out, data in [("tj4d", "data_tj4d"), ("tj4d_w3", "data_tj4d_w3")]:
+        assert json.loads((out / run_out / "stage1" / "run.json").read_text())["data"] == str(out / data)
     # another world: the synthetic seed reached the generator (the first frame's labels differ)
     first = sorted((out / "data_tj4d" / "training" / "label_2").glob("*.txt"))[0].name
     assert (out / "data_tj4d" / "training" / "label_2" / first).read_text() != \
         (out / "data_tj4d_w3" / "training" / "label_2" / first).read_text()
-    assert "### World 3 (`m3det synth --seed 3`)" in figs["markdown"]
+    assert "### World 3 (synthetic seed 3)" in figs["markdown"]
+    assert "### Over the worlds (each row's runs of every world)" in figs["markdown"]
     assert "| Stage 1 + track continuation |" in figs["markdown"]
     assert (out / "accuracy.json").is_file()
