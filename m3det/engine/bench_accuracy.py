@@ -189,39 +189,57 @@ def tj4d_table(rows: dict[str, list[dict]], classes: list[str]) -> str:
 
 
 def over_worlds(reports: dict[int, Any]) -> dict:
-    """One table's rows over several worlds (``{world: AblationReport}``, each of the same table): each run's gain
-    over its own world's stage 1, pooled over worlds x seeds (mean +- std, per region), and the table's reference
-    row (stage 2) against each other row by :func:`~m3det.engine.ablate.gain_needed` on those pooled gains (entire
-    area; the TJ4D protocol's one region). Within a world a row's gain and the reference's share their stage 1;
-    across worlds the spread of the gains counts in the std. This is not stricter than each world's own verdicts
-    (a large gain on one world can carry a control another world fails on): the per-world tables stay beside it.
+    """One table's rows over several worlds (``{world: AblationReport}``, each of the same table).
+
+    * ``rows``: each run's gain over its own world's stage 1, pooled over worlds x seeds (mean +- std, per region):
+      how much a row adds, world spread included.
+    * ``controls``: the table's reference row (stage 2) against each other row, within each world: ``gain`` the mean
+      over the worlds of (reference mean - row mean) of that world, ``needed`` :data:`~m3det.engine.ablate.GAIN_STDS`
+      times the two rows' seed spreads combined, each the within-world sample variance pooled over the worlds (a
+      one-value row per world, the stage-1 checkpoint, contributes 0). Two rows of one world share its data and stage
+      1, so the spread between worlds does not enter; with one world this is that world's own verdict
+      (:func:`~m3det.engine.ablate.gain_needed`). Entire area (the TJ4D protocol's one region).
 
     Returns ``{"worlds": [w, ...] (ints), "protocol", "rows": {name: {region: {"mean", "std", "n"}}}, "reference":
     name or None, "controls": {name: {"gain", "needed", "excess", "beats"}}}`` (``needed``, ``excess`` and
-    ``beats`` None with one reference run: undecidable).
+    ``beats`` None without two reference runs in some world: undecidable).
     """
-    from m3det.engine.ablate import gain_needed, mean_std
+    import math
+
+    from m3det.engine.ablate import GAIN_STDS, mean_std
 
     first = next(iter(reports.values()))
     regions = ["eaa", "roi"] if first.protocol == "vod" else ["eaa"]
     gains: dict[str, dict[str, list[float]]] = {}
+    per_world: dict[str, list[list[float]]] = {}  # row -> each world's EAA values
     for report in reports.values():
         base = next(r for r in report.results if r.variant.kind == "stage1")
         for r in report.results:
+            per_world.setdefault(r.variant.name, []).append(r.values("eaa"))
             for reg in regions:
                 b = mean_std(base.values(reg))[0]
                 gains.setdefault(r.variant.name, {}).setdefault(reg, []).extend(v - b for v in r.values(reg))
     rows = {name: {reg: dict(zip(("mean", "std"), mean_std(v)), n=len(v)) for reg, v in by_region.items()}
             for name, by_region in gains.items()}
+
+    def pooled_variance(worlds: list[list[float]]) -> float | None:
+        dof = sum(len(v) - 1 for v in worlds)
+        if dof == 0:
+            return None
+        return sum(sum((x - mean_std(v)[0]) ** 2 for x in v) for v in worlds) / dof
+
     ref = first.table.reference
     controls = {}
     if ref is not None:
-        for name, by_region in gains.items():
-            if name != ref:
-                gain, needed = gain_needed(gains[ref]["eaa"], by_region["eaa"])
-                controls[name] = {"gain": gain, "needed": needed,
-                                  "excess": None if needed is None else gain - needed,
-                                  "beats": None if needed is None else gain > needed}
+        var_ref = pooled_variance(per_world[ref])
+        for name, worlds in per_world.items():
+            if name == ref:
+                continue
+            gain = sum(mean_std(a)[0] - mean_std(b)[0] for a, b in zip(per_world[ref], worlds)) / len(worlds)
+            needed = None if var_ref is None else GAIN_STDS * math.sqrt(var_ref + (pooled_variance(worlds) or 0.0))
+            controls[name] = {"gain": gain, "needed": needed,
+                              "excess": None if needed is None else gain - needed,
+                              "beats": None if needed is None else gain > needed}
     return {"worlds": list(reports), "protocol": first.protocol, "rows": rows, "reference": ref,
             "controls": controls}
 
@@ -249,8 +267,10 @@ def format_over_worlds(summary: dict, table: Any) -> str:
         lines.append("")
         for name, c in summary["controls"].items():
             word = "undecided (needs at least 2 runs)" if c["beats"] is None else \
-                f"{'a gain' if c['beats'] else 'no gain'} (needs > {c['needed']:.2f}: {GAIN_STDS:g} std)"
-            lines.append(f"- {summary['reference']} vs {name}: {c['gain']:+.2f} {names['eaa']} over worlds: {word}")
+                f"{'a gain' if c['beats'] else 'no gain'} (needs > {c['needed']:.2f}: {GAIN_STDS:g} std of the seeds " \
+                f"within a world)"
+            lines.append(f"- {summary['reference']} vs {name}: {c['gain']:+.2f} {names['eaa']}, the worlds' mean of "
+                         f"each world's difference: {word}")
     return "\n".join(lines)
 
 

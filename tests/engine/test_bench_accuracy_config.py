@@ -100,10 +100,12 @@ def _report(stage1: float, rows: dict[str, list[float]], table=None, protocol: s
 
 def test_over_worlds_pools_each_runs_gain_over_its_own_worlds_stage1():
     """Hand-computed: world 0 (stage 1 30) and world 1 (stage 1 34), two seeds a row.
-    stage 2 gains 5, 6 | 3, 5: mean 4.75, sample std sqrt(19/12); (b) gains 1, 2 | 1, 1: mean 1.25, std 0.5:
-    gain 3.5 against 2 * sqrt(19/12 + 1/4) (a gain); (c) gains 3, 4 | 2, 3: mean 3, std sqrt(2/3): gain 1.75 against
-    2 * sqrt(19/12 + 8/12) = 3 (no gain). (Gains over one stage 1 pooled over the worlds, 32, would give stage 2
-    3, 4, 5, 7 and (b) -1, 0, 3, 3: other stds.)"""
+    Gains pooled over worlds x seeds: stage 2 5, 6 | 3, 5: mean 4.75, sample std sqrt(19/12); (b) 1, 2 | 1, 1: mean
+    1.25, std 0.5. (Gains over one stage 1 pooled over the worlds, 32, would give stage 2 3, 4, 5, 7 and (b) -1, 0,
+    3, 3: other stds.) Verdicts within each world: stage 2 vs (b) differs by 4 (world 0) and 3 (world 1): gain 3.5;
+    the seed variances pooled over the worlds are (0.5 + 2) / 2 = 1.25 for stage 2 and (0.5 + 0) / 2 = 0.25 for (b):
+    needs 2 * sqrt(1.5) (a gain); vs (c) 2 and 1.5: gain 1.75 against 2 * sqrt(1.25 + 0.5) (no gain); vs stage 1
+    (one checkpoint a world: no spread) 5.5 and 4: 4.75 against 2 * sqrt(1.25)."""
     import math
 
     from m3det.engine.bench_accuracy import format_over_worlds, over_worlds
@@ -120,16 +122,19 @@ def test_over_worlds_pools_each_runs_gain_over_its_own_worlds_stage1():
     assert s["rows"]["stage2"]["roi"]["mean"] == pytest.approx(14.75)
     assert s["rows"]["stage1"]["eaa"] == {"mean": 0.0, "std": 0.0, "n": 2}
     b = s["controls"]["no_history"]
-    assert b["gain"] == pytest.approx(3.5) and b["needed"] == pytest.approx(2 * math.sqrt(19 / 12 + 0.25))
+    assert b["gain"] == pytest.approx(3.5) and b["needed"] == pytest.approx(2 * math.sqrt(1.5))
     assert b["excess"] == pytest.approx(3.5 - b["needed"]) and b["beats"] is True
     c = s["controls"]["shuffled"]
-    assert c["gain"] == pytest.approx(1.75) and c["needed"] == pytest.approx(3.0) and c["beats"] is False
-    assert s["controls"]["stage1"]["gain"] == pytest.approx(4.75) and s["controls"]["stage1"]["beats"] is True
+    assert c["gain"] == pytest.approx(1.75) and c["needed"] == pytest.approx(2 * math.sqrt(1.75))
+    assert c["beats"] is False
+    s1 = s["controls"]["stage1"]
+    assert s1["gain"] == pytest.approx(4.75) and s1["needed"] == pytest.approx(2 * math.sqrt(1.25)) and s1["beats"]
     md = format_over_worlds(s, reports[0].table).splitlines()
     assert md[0] == "**Gain over each world's stage 1 (3D mAP points), mean ± std over worlds × seeds (worlds 0, 1)**"
     assert md[2:4] == ["| Model | gain EAA | gain RoI | runs |", "|---|---|---|---|"]
     assert "| stage 2 | +4.75 ± 1.26 | +14.75 ± 1.26 | 4 |" in md
-    assert "- stage2 vs shuffled: +1.75 EAA over worlds: no gain (needs > 3.00: 2 std)" in md
+    assert "- stage2 vs shuffled: +1.75 EAA, the worlds' mean of each world's difference: no gain (needs > 2.65: " \
+           "2 std of the seeds within a world)" in md
 
 
 def test_over_one_world_and_the_tj4d_protocol():
@@ -140,6 +145,11 @@ def test_over_one_world_and_the_tj4d_protocol():
     one = {0: _report(30.0, {"no_history": [31.0, 33.0], "stage2": [35.0, 36.0]})}
     md = format_over_worlds(over_worlds(one), one[0].table)
     assert "over seeds**" in md and "over worlds" not in md and "- stage2 vs" not in md
+    # one world: the verdict is that world's own (ablate.gain_needed, as its table prints it)
+    from m3det.engine.ablate import gain_needed
+
+    c = over_worlds(one)["controls"]["no_history"]
+    assert (c["gain"], c["needed"]) == pytest.approx(gain_needed([35.0, 36.0], [31.0, 33.0]))
     table = _stage2_table(2)
     tj = {0: _report(20.0, {"stage1_tracked": [21.0], "stage2": [24.0, 26.0]}, table, "tj4d"),
           2: _report(22.0, {"stage1_tracked": [22.5], "stage2": [25.0, 26.0]}, table, "tj4d")}
