@@ -21,8 +21,9 @@ vod:
   synth: {clips: 12, frames: 80}     # each world's data (`m3det synth`'s config, its seed aside)
   # two synthetic worlds (`m3det synth --seed W`), each with its own data, stage 1 and stage 2: a world validates on
   # 3 clips, and on another world's clips the same checkpoints gained 0.7 (camera + radar) and 2.4 (radar only) mAP
-  # less (docs/BENCHMARKS.md, session 16), so the targets are judged over worlds x seeds; world 0 is the one-world
-  # benchmark of sessions 2-16 (same folders)
+  # less (docs/BENCHMARKS.md, session 16), so the gains are pooled over worlds x seeds and the control verdicts
+  # averaged over the worlds, each judged within its world; world 0 is the one-world benchmark of sessions 2-16
+  # (same folders)
   worlds: [0, 1]
   detectors: [camera_radar, radar_only]
   overrides:

@@ -192,7 +192,7 @@ def over_worlds(reports: dict[int, Any]) -> dict:
     """One table's rows over several worlds (``{world: AblationReport}``, each of the same table).
 
     * ``rows``: each run's gain over its own world's stage 1, pooled over worlds x seeds (mean +- std, per region):
-      how much a row adds, world spread included.
+      how much a row adds, world spread included; a world with more seeds weighs more here than in ``controls``.
     * ``controls``: the table's reference row (stage 2) against each other row, within each world: ``gain`` the mean
       over the worlds of (reference mean - row mean) of that world, ``needed`` :data:`~m3det.engine.ablate.GAIN_STDS`
       times the two rows' seed spreads combined, each the within-world sample variance pooled over the worlds (a
@@ -203,15 +203,20 @@ def over_worlds(reports: dict[int, Any]) -> dict:
     Returns ``{"worlds": [w, ...] (ints), "protocol", "rows": {name: {region: {"mean", "std", "n"}}}, "reference":
     name or None, "controls": {name: {"gain", "needed", "excess", "beats"}}}`` (``needed``, ``excess`` and
     ``beats`` None without two reference runs in some world: undecidable).
+    Raises:
+        ValueError: the worlds' reports do not hold the same rows.
     """
     import math
 
     from m3det.engine.ablate import GAIN_STDS, mean_std
 
     first = next(iter(reports.values()))
+    names = [r.variant.name for r in first.results]
+    if any([r.variant.name for r in rep.results] != names for rep in reports.values()):
+        raise ValueError(f"over_worlds: the worlds' tables hold different rows (expected {names} in each)")
     regions = ["eaa", "roi"] if first.protocol == "vod" else ["eaa"]
     gains: dict[str, dict[str, list[float]]] = {}
-    per_world: dict[str, list[list[float]]] = {}  # row -> each world's EAA values
+    per_world: dict[str, list[list[float]]] = {}  # row -> each world's EAA values, in the worlds' order
     for report in reports.values():
         base = next(r for r in report.results if r.variant.kind == "stage1")
         for r in report.results:
@@ -266,7 +271,7 @@ def format_over_worlds(summary: dict, table: Any) -> str:
     if several and summary["controls"]:
         lines.append("")
         for name, c in summary["controls"].items():
-            word = "undecided (needs at least 2 runs)" if c["beats"] is None else \
+            word = "undecided (needs 2 reference runs in a world)" if c["beats"] is None else \
                 f"{'a gain' if c['beats'] else 'no gain'} (needs > {c['needed']:.2f}: {GAIN_STDS:g} std of the seeds " \
                 f"within a world)"
             lines.append(f"- {summary['reference']} vs {name}: {c['gain']:+.2f} {names['eaa']}, the worlds' mean of "

@@ -161,6 +161,33 @@ def test_over_one_world_and_the_tj4d_protocol():
     assert lines[2] == "| Model | gain 3D mAP | runs |" and "| stage 1 + M3 | +4.25 ± 1.26 | 4 |" in lines
 
 
+def test_over_worlds_with_unequal_seed_counts_pools_the_variance_by_degrees_of_freedom():
+    """World 0 with 3 seeds a row, world 1 with 2. Stage 2: 34, 35, 36 (stage 1 30) | 37, 39 (stage 1 34); (b): 31,
+    32, 33 | 35, 35. Per-world differences 3 and 3: gain 3. Stage 2's sums of squares 2 and 2 over 2 + 1 degrees of
+    freedom: variance 4/3 (the plain mean of the two variances, (1 + 2) / 2, would differ); (b)'s 2 and 0: 2/3.
+    Needs 2 * sqrt(2) = 2.83. Rows: stage 2 gains 4, 5, 6 | 3, 5: mean 4.6 (world 0 weighs 3/5), while the
+    stage-1 verdict's gain is the worlds' mean, (5 + 4) / 2 = 4.5. A reference with one seed a world: undecided;
+    two worlds with different rows: refused."""
+    import math
+
+    from m3det.engine.bench_accuracy import format_over_worlds, over_worlds
+
+    s = over_worlds({0: _report(30.0, {"no_history": [31.0, 32.0, 33.0], "stage2": [34.0, 35.0, 36.0]}),
+                     1: _report(34.0, {"no_history": [35.0, 35.0], "stage2": [37.0, 39.0]})})
+    b = s["controls"]["no_history"]
+    assert b["gain"] == pytest.approx(3.0) and b["needed"] == pytest.approx(2 * math.sqrt(2)) and b["beats"] is True
+    assert s["rows"]["stage2"]["eaa"]["mean"] == pytest.approx(4.6)
+    assert s["controls"]["stage1"]["gain"] == pytest.approx(4.5)
+    one_seed = {0: _report(30.0, {"no_history": [31.0], "stage2": [35.0]}),
+                1: _report(34.0, {"no_history": [35.0], "stage2": [37.0]})}
+    u = over_worlds(one_seed)
+    assert u["controls"]["no_history"] == {"gain": pytest.approx(3.0), "needed": None, "excess": None, "beats": None}
+    assert "undecided (needs 2 reference runs in a world)" in format_over_worlds(u, one_seed[0].table)
+    with pytest.raises(ValueError, match="different rows"):
+        over_worlds({0: _report(30.0, {"no_history": [31.0], "stage2": [35.0, 36.0]}),
+                     1: _report(34.0, {"stage2": [37.0, 38.0]})})
+
+
 def test_a_tiny_tj4d_part_runs_end_to_end_on_two_worlds(tmp_path):
     """The TJ4D part on a few frames (one training step a stage) and two synthetic worlds: each world has its own
     data and stage 1; the Table III rows (stage 1, stage 1 + track continuation, stage 1 + M3, each scored with the
