@@ -25,6 +25,9 @@ vod:
   # averaged over the worlds, each judged within its world; world 0 is the one-world benchmark of sessions 2-16
   # (same folders)
   worlds: [0, 1]
+  # a third world that no run trains on: every checkpoint of both worlds is also scored on its 8 held-out clips
+  # (640 frames, against a world's own 3), which no setting was chosen on either (about 1 min a checkpoint)
+  test: {seed: 100, synth: {clips: 9, val_fraction: 0.9}}
   detectors: [camera_radar, radar_only]
   overrides:
     - training.num_threads=1

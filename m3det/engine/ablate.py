@@ -35,7 +35,8 @@ from m3det.errors import ConfigError, DataError
 from m3det.io import atomic_write_json
 
 __all__ = ["ABLATIONS_FILE", "Variant", "AblationTable", "load_tables", "figures_from_score", "VariantResult",
-           "AblationReport", "run_ablation", "format_table", "mean_std", "gain_needed", "beats", "tracked_detections_dir"]
+           "AblationReport", "run_ablation", "score_on", "format_table", "mean_std", "gain_needed", "beats",
+           "tracked_detections_dir"]
 
 ABLATIONS_FILE = PRESETS_DIR / "ablations.yaml"
 """The default table definitions."""
@@ -300,15 +301,16 @@ def _train_runs(runs: list[_Run], data: Path, device: str | None, progress: bool
                 print(f"ablate: trained {futures[f].run_dir} ({done_count}/{len(todo)})", file=sys.stderr)
 
 
-def _evaluate_stage1(cfg: Config, checkpoint: Path, ds, val_ids: list[str], device: str | None, out: Path,
-                     progress: bool) -> dict:
+def _evaluate_checkpoint(cfg: Config, checkpoint: Path, ds, val_ids: list[str], device: str | None,
+                         det_dir: Path, saved: Path, progress: bool, desc: str) -> dict:
+    """Figures of ``checkpoint`` run over ``val_ids`` (detection files in ``det_dir``); kept in ``saved`` and read
+    back from there while it names the same checkpoint, so a continued benchmark does not run it again."""
     from m3det.engine.distributed import init_distributed, shutdown
     from m3det.engine.evaluate import evaluate_split
     from m3det.engine.restore import restore_model
 
     import json
 
-    saved = out / "stage1_eval.json"
     if saved.exists():
         prev = json.loads(saved.read_text())
         if prev.get("checkpoint") == str(checkpoint.resolve()):
@@ -316,13 +318,19 @@ def _evaluate_stage1(cfg: Config, checkpoint: Path, ds, val_ids: list[str], devi
     ctx = init_distributed(device)
     try:
         restored = restore_model(cfg, checkpoint, ctx.device)
-        report = evaluate_split(restored.model, ds, val_ids, cfg, ctx.device, out / "stage1_val_detections",
-                                restored.stage.predict, progress=progress, desc="eval stage 1")
+        report = evaluate_split(restored.model, ds, val_ids, cfg, ctx.device, det_dir, restored.stage.predict,
+                                progress=progress, desc=desc)
     finally:
         shutdown(ctx)
     figs = figures_from_score(report.score.result, cfg.evaluation.protocol)
     atomic_write_json(saved, {"checkpoint": str(checkpoint.resolve()), "figures": figs})
     return figs
+
+
+def _evaluate_stage1(cfg: Config, checkpoint: Path, ds, val_ids: list[str], device: str | None, out: Path,
+                     progress: bool) -> dict:
+    return _evaluate_checkpoint(cfg, checkpoint, ds, val_ids, device, out / "stage1_val_detections",
+                                out / "stage1_eval.json", progress, "eval stage 1")
 
 
 def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: str | Path,
@@ -417,6 +425,56 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
     report = AblationReport(table_name, table, results, str(stage1), cfg1.evaluation.protocol)
     atomic_write_json(out / f"{table_name}.json", report.as_dict())
     return report
+
+
+def score_on(report: AblationReport, data: str | Path, out: str | Path, overrides: Sequence[str] = (),
+             device: str | None = None, progress: bool = True) -> AblationReport:
+    """A finished ablation's checkpoints (``report``, of :func:`run_ablation`) scored on the validation split of
+    other data, ``data``: a test set that none of its runs trained on and none of its settings were chosen on.
+
+    Each row is scored as on its own data: stage 1 (``OUT/stage1_val_detections``), its detections tracked with
+    the row's config (``stage1_tracked``), every trained row's ``last.pt`` streamed with the row's config
+    (``OUT/runs/<row>/seed<s>``). The config is the checkpoint's with ``overrides`` and the row's ``set``
+    applied again, as :func:`run_ablation` built it to train: a run trained before the recipe changed is scored
+    with today's. Figures are kept in ``OUT`` (a continued benchmark does not run a checkpoint twice).
+    Returns the report of the same rows, seeds and run folders with these figures.
+    """
+    from m3det.data.pipeline import Pipeline
+    from m3det.data.registry import open_dataset
+    from m3det.engine.restore import checkpoint_config
+    from m3det.engine.run_dir import RunDir
+
+    out = Path(out)
+    overrides = list(overrides)
+    stage1 = Path(report.stage1_checkpoint)
+    cfg1 = checkpoint_config(stage1, overrides)
+    if cfg1.training.num_threads:
+        torch.set_num_threads(cfg1.training.num_threads)
+    ds = open_dataset(Path(data), cfg1, load_images=Pipeline(cfg1, train=False).use_camera)
+    ids = ds.frame_ids(cfg1.training.val_split)
+    if not ids:
+        raise DataError(ds.root, f"split {cfg1.training.val_split!r} lists no frames")
+    stage1_figures = _evaluate_stage1(cfg1, stage1, ds, ids, device, out, progress)
+    results = []
+    for r in report.results:
+        v = r.variant
+        row = [*overrides, *report.table.base, *v.set] if v.kind == "stage2" else [*overrides, *v.set]
+        if v.kind == "stage1":
+            figures = [stage1_figures]
+        elif v.kind == "stage1_tracked":
+            figures = [_score_stage1_tracked(v.name, checkpoint_config(stage1, row), ds, ids, out)]
+        else:
+            figures = []
+            for run_dir in map(Path, r.run_dirs):
+                ckpt = RunDir(run_dir).last
+                dest = out / "runs" / v.name / run_dir.name
+                figures.append(_evaluate_checkpoint(checkpoint_config(ckpt, row), ckpt, ds, ids, device,
+                                                    dest / "val_detections", dest / "eval.json", progress,
+                                                    f"eval {v.name} {run_dir.name}"))
+        results.append(VariantResult(v, list(r.seeds), figures, list(r.run_dirs)))
+    scored = AblationReport(report.table_name, report.table, results, report.stage1_checkpoint, report.protocol)
+    atomic_write_json(out / f"{report.table_name}.json", scored.as_dict())
+    return scored
 
 
 def _cache_finished(root: Path) -> bool:

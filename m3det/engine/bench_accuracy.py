@@ -13,7 +13,9 @@ Each layout runs on every synthetic world of its ``worlds`` list (the synthetic 
 its own data, stage 1 and stage 2), and :func:`over_worlds` pools the rows' gains over their world's stage 1
 across worlds x seeds. Each world's validation split is three clips: scored on another world's validation clips,
 the same checkpoints gained 0.7 (camera + radar) and 2.4 (radar only) mAP less (docs/BENCHMARKS.md, "Stage 2 vs
-stage 1", session 16), so a target is judged over worlds, not over training seeds only.
+stage 1", session 16), so a target is judged over worlds, not over training seeds only. ``vod.test`` names one
+more world that no run trains on, with more clips held out: every checkpoint of every world is also scored on its
+held-out clips (:func:`m3det.engine.ablate.score_on`), and the same summary is made of those figures.
 
 Every step continues an interrupted benchmark (finished runs are re-scored, not retrained); world 0 keeps the
 folder names of a one-world benchmark (:func:`world_dir`), so a longer ``worlds`` list continues an older one.
@@ -27,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from m3det.errors import ConfigError
 
@@ -42,6 +44,26 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+def _no_seed_key(synth: dict[str, Any], where: str) -> dict[str, Any]:
+    if "seed" in synth:
+        raise ValueError(f"the data's seed is set by {where}, not by synth.seed")
+    return synth
+
+
+class TestWorld(_Strict):
+    """A synthetic world that no run trains on: every checkpoint of every world is also scored on its validation
+    clips (:func:`m3det.engine.ablate.score_on`), which a world's settings were not chosen on either."""
+
+    seed: int = Field(ge=0)
+    synth: dict[str, Any] = Field(default_factory=dict)
+    """Settings over the layout's ``synth`` (more clips, most of them held out: a bigger validation split)."""
+
+    @field_validator("synth")
+    @classmethod
+    def _no_seed(cls, synth: dict[str, Any]) -> dict[str, Any]:
+        return _no_seed_key(synth, "test.seed")
+
+
 class LayoutRun(_Strict):
     preset: str
     synth: dict[str, Any] = Field(default_factory=dict)
@@ -50,13 +72,12 @@ class LayoutRun(_Strict):
     """The synthetic seeds of the worlds the layout's tables run on, each with its own data and stage 1."""
     detectors: list[str] = Field(default_factory=lambda: ["camera_radar"])
     overrides: list[str] = Field(default_factory=list)
+    test: TestWorld | None = None
 
     @field_validator("synth")
     @classmethod
     def _no_seed(cls, synth: dict[str, Any]) -> dict[str, Any]:
-        if "seed" in synth:
-            raise ValueError("the data's seed is set by the layout's `worlds` list, not by synth.seed")
-        return synth
+        return _no_seed_key(synth, "the layout's `worlds` list")
 
     @field_validator("worlds")
     @classmethod
@@ -65,6 +86,13 @@ class LayoutRun(_Strict):
             raise ValueError(f"expected distinct non-negative synthetic seeds, got {worlds}")
         return worlds
 
+    @model_validator(mode="after")
+    def _test_is_another_world(self) -> "LayoutRun":
+        if self.test is not None and self.test.seed in self.worlds:
+            raise ValueError(f"test.seed {self.test.seed} is one of the worlds {self.worlds}: a test world is one "
+                             f"that no run trains on")
+        return self
+
 
 class AccuracyConfig(_Strict):
     seeds: int = Field(3, ge=1)
@@ -72,6 +100,13 @@ class AccuracyConfig(_Strict):
     """Overrides both layouts share (the stage-2 recipe), applied before each layout's own ``overrides``."""
     vod: LayoutRun
     tj4d: LayoutRun | None = None
+
+    @field_validator("tj4d")
+    @classmethod
+    def _no_tj4d_test(cls, tj4d: LayoutRun | None) -> LayoutRun | None:
+        if tj4d is not None and tj4d.test is not None:
+            raise ValueError("a test world is run for the VoD layout only (the TJ4D part is a figure for scale)")
+        return tj4d
 
     def sets(self, layout: LayoutRun) -> list[str]:
         """The overrides a layout's runs load their preset with: ``stage2_recipe``, then the layout's own."""
@@ -132,6 +167,13 @@ def _data(root: Path, synth: dict, seed: int) -> Path:
             generate(load_synth_config({**synth, "seed": seed}, source="bench accuracy synth"), root, workers=2,
                      overwrite=True)
     return root
+
+
+def _held_out_clips(root: Path) -> int:
+    """How many clips of synthetic data ``root`` (its ``clips.json``) are held out of training."""
+    import json
+
+    return sum(c["split"] != "train" for c in json.loads((root / "clips.json").read_text())["clips"])
 
 
 @contextmanager
@@ -296,11 +338,13 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
     ``{"seeds", "vod": {detector: {"worlds": {"w": {"ablation"}}, "over_worlds"}}, "tj4d": {"worlds": {"w":
     {"ablation", "rows"}}, "rows", "over_worlds"} or None}``: ``ablation`` a world's controls table
     (:meth:`~m3det.engine.ablate.AblationReport.as_dict`), ``rows`` the Table III rows (TJ4D protocol; at the top,
-    pooled over the worlds), ``over_worlds`` :func:`over_worlds`'s summary; world keys are strings (JSON).
+    pooled over the worlds), ``over_worlds`` :func:`over_worlds`'s summary; world keys are strings (JSON). With
+    ``vod.test``, each detector's entry also holds ``"test": {"seed", "clips", "worlds": {"w": {"ablation"}},
+    "over_worlds"}``: every world's checkpoints scored on the test world's held-out clips.
     ``jobs``: trained runs at a time (:func:`m3det.engine.ablate.run_ablation`)."""
     from m3det.config import load as load_config
     from m3det.data.registry import open_dataset
-    from m3det.engine.ablate import format_table, load_tables, run_ablation
+    from m3det.engine.ablate import format_table, load_tables, run_ablation, score_on
     from m3det.io import atomic_write_json, atomic_write_text
 
     out = Path(out)
@@ -316,6 +360,9 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
 
     controls = load_tables()["controls"]
     vod_data = {w: _data(world_dir(out, "data_vod", w), acc.vod.synth, w) for w in acc.vod.worlds}
+    test = acc.vod.test
+    test_data = None if test is None else _data(out / f"data_vod_test{test.seed}", {**acc.vod.synth, **test.synth},
+                                                test.seed)
     for det in acc.vod.detectors:
         sets = [*acc.sets(acc.vod), f"model.detector={det}"]
         reports = {w: run_ablation("controls", controls, data, world_dir(out, f"vod_{det}", w),
@@ -328,6 +375,18 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
         for w, r in reports.items():
             md += [*heading(acc.vod, w), format_table(r), ""]
         md += [*pooled_heading(acc.vod), format_over_worlds(summary, controls), ""]
+        if test_data is not None:
+            tested = {w: score_on(r, test_data, world_dir(out, f"vod_{det}", w) / f"test{test.seed}", sets,
+                                  device=device, progress=progress) for w, r in reports.items()}
+            test_summary = over_worlds(tested)
+            figures["vod"][det]["test"] = {"seed": test.seed, "clips": _held_out_clips(test_data),
+                                           "worlds": {str(w): {"ablation": r.as_dict()} for w, r in tested.items()},
+                                           "over_worlds": test_summary}
+            md += [f"### Scored on the test world (synthetic seed {test.seed}: {_held_out_clips(test_data)} "
+                   f"validation clips that no run trained on)", ""]
+            for w, r in tested.items():
+                md += [f"#### World {w}'s checkpoints", "", format_table(r), ""]
+            md += [format_over_worlds(test_summary, controls), ""]
     if acc.tj4d is not None:
         sets = acc.sets(acc.tj4d)
         cfg = load_config(acc.tj4d.preset, sets)

@@ -283,3 +283,76 @@ def test_tracker_only_rows_train_nothing_and_track_with_their_own_settings(tmp_p
     assert [r.variant.name for r in report.results] == ["stage1", "off", "on"]
     assert all(len(r.figures) == 1 for r in report.results)
     assert not (tmp_path / "abl" / "runs").exists()  # nothing trained
+
+
+def test_score_on_repeats_the_tables_figures_on_its_own_data_and_scores_a_test_world(tmp_path_factory, tmp_path,
+                                                                                     monkeypatch):
+    """:func:`score_on`: every row's checkpoint scored on other data. On the ablation's own data it repeats the
+    table's figures exactly (the trainer's last validation is its ``last.pt``); on a test world it writes detection
+    files for that world's validation frames, with each row's config and the command's overrides applied again;
+    scored twice, it evaluates nothing the second time."""
+    from m3det.data.registry import open_dataset
+    from m3det.data.synthetic.config import SynthConfig
+    from m3det.data.synthetic.generate import generate
+    from m3det.engine import ablate
+    from m3det.engine.ablate import AblationTable, Variant, score_on
+
+    from stage2_setup import SYNTH
+
+    world = make_world(tmp_path_factory.getbasetemp() / "stage2")
+    table = AblationTable(title="t", layout="controls", reference="s2", columns=["Model"], variants=[
+        Variant(name="stage1", kind="stage1", marks=["stage 1"]),
+        Variant(name="tracked", kind="stage1_tracked", marks=["tracked"], set=["tracking.continuation.enabled=true"]),
+        Variant(name="ft", kind="stage1_finetune", marks=["(a)"]),
+        Variant(name="b", kind="stage2", marks=["(b)"], set=["model.stage2.num_frames=1"]),
+        Variant(name="s2", kind="stage2", marks=["stage 2"])])
+    over = ["training.stage2_epochs=1", "training.max_steps=1", "training.num_threads=1", "training.eval_batch_size=1",
+            "cache.dtype=float32"]
+    report = run_ablation("t", table, world.data, tmp_path / "abl", stage1=world.stage1, overrides=over,
+                          progress=False)
+    same = score_on(report, world.data, tmp_path / "own", over, progress=False)
+    assert [r.figures for r in same.results] == [r.figures for r in report.results]
+    assert [r.run_dirs for r in same.results] == [r.run_dirs for r in report.results]
+    # not only the (untrained, near-zero) figures: every detection file is the one the table was scored from
+    for mine, theirs in [("stage1_val_detections", tmp_path / "abl" / "stage1_val_detections"),
+                         ("tracked/tracked", tmp_path / "abl" / "tracked" / "tracked"),
+                         *[(f"runs/{r}/seed0/val_detections", tmp_path / "abl" / "runs" / r / "seed0" / "val_detections")
+                           for r in ("ft", "b", "s2")]]:
+        files = sorted(theirs.glob("*.txt"))
+        assert files and sum(len(f.read_text().splitlines()) for f in files) > 0, mine
+        assert [f.name for f in sorted((tmp_path / "own" / mine).glob("*.txt"))] == [f.name for f in files]
+        assert all((tmp_path / "own" / mine / f.name).read_bytes() == f.read_bytes() for f in files), mine
+
+    other = tmp_path / "test_world"
+    generate(SynthConfig(**{**SYNTH, "seed": 5, "frames": 7, "clip_id_gap": 40}), other, overwrite=True)
+    val_ids = open_dataset(other, load_config("tiny")).frame_ids("val")
+    assert val_ids and not set(val_ids) & set(open_dataset(world.data, load_config("tiny")).frame_ids("val"))
+    seen = []
+    real = ablate._evaluate_checkpoint
+
+    def spy(cfg, checkpoint, ds, ids, *args):
+        seen.append((Path(checkpoint).parent.parent.parent.name, cfg.model.stage2.num_frames,
+                     cfg.tracking.continuation.enabled))
+        assert ds.root == other and ids == val_ids
+        return real(cfg, checkpoint, ds, ids, *args)
+
+    monkeypatch.setattr(ablate, "_evaluate_checkpoint", spy)
+    tested = score_on(report, other, tmp_path / "test", [*over, "tracking.continuation.enabled=true"],
+                      progress=False)
+    n = load_config("tiny").model.stage2.num_frames
+    assert seen[1:] == [("ft", n, True), ("b", 1, True), ("s2", n, True)]  # seen[0]: stage 1
+    for row, folder in [("stage1", "stage1_val_detections"), ("tracked", "tracked/tracked"),
+                        ("ft", "runs/ft/seed0/val_detections"), ("b", "runs/b/seed0/val_detections"),
+                        ("s2", "runs/s2/seed0/val_detections")]:
+        assert sorted(p.stem for p in (tmp_path / "test" / folder).glob("*.txt")) == val_ids, row
+    assert all(len(r.figures) == 1 and 0.0 <= r.values()[0] <= 100.0 for r in tested.results)
+    assert json.loads((tmp_path / "test" / "t.json").read_text())["rows"][4]["figures"] == tested.results[4].figures
+    import m3det.engine.evaluate
+
+    def no_eval(*args, **kwargs):
+        raise AssertionError("a checkpoint already scored was run again")
+
+    monkeypatch.setattr(m3det.engine.evaluate, "evaluate_split", no_eval)
+    again = score_on(report, other, tmp_path / "test", [*over, "tracking.continuation.enabled=true"],
+                     progress=False)
+    assert [r.figures for r in again.results] == [r.figures for r in tested.results]

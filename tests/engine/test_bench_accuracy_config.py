@@ -14,6 +14,7 @@ def test_shipped_benchmark_runs_validate():
     assert acc.seeds == 5  # README and BENCHMARKS quote the benchmark's 5 seeds
     assert set(acc.vod.detectors) == {"camera_radar", "radar_only"}
     assert acc.vod.worlds == [0, 1] and acc.tj4d.worlds == [0]  # README and BENCHMARKS name both worlds
+    assert acc.vod.test.seed == 100 and acc.tj4d.test is None  # and the VoD part's test world
     cfg = load_config(acc.vod.preset, acc.sets(acc.vod))
     # the recipe BENCHMARKS documents, read back through the config system
     assert (cfg.tracking.birth_score_threshold, cfg.tracking.max_age) == (0.1, 4)
@@ -72,6 +73,18 @@ def test_worlds_must_be_distinct_and_the_seed_is_not_a_synth_key():
         load_accuracy_config(None, ["tj4d.worlds=[-1]"])
     with pytest.raises(ConfigError, match=r"vod\.synth: .*`worlds`"):
         load_accuracy_config(None, ["vod.synth={clips: 12, frames: 80, seed: 3}"])
+
+
+def test_the_test_world_is_no_training_world_and_vod_only():
+    with pytest.raises(ConfigError, match=r"vod: .*test.seed 1 is one of the worlds \[0, 1\]"):
+        load_accuracy_config(None, ["vod.test={seed: 1}"])
+    with pytest.raises(ConfigError, match=r"vod\.test\.synth: .*test\.seed"):
+        load_accuracy_config(None, ["vod.test={seed: 7, synth: {seed: 7}}"])
+    with pytest.raises(ConfigError, match=r"tj4d: .*VoD layout only"):
+        load_accuracy_config(None, ["tj4d.test={seed: 7}"])
+    with pytest.raises(ConfigError, match=r"vod\.test\.seed"):
+        load_accuracy_config(None, ["vod.test={seed: -2}"])
+    assert load_accuracy_config(None, ["vod.test=null"]).vod.test is None
 
 
 def test_world_zero_keeps_a_one_world_benchmarks_folders(tmp_path):
@@ -223,3 +236,36 @@ def test_a_tiny_tj4d_part_runs_end_to_end_on_two_worlds(tmp_path):
     assert "### Over the worlds (each row's runs of every world)" in figs["markdown"]
     assert "| Stage 1 + track continuation |" in figs["markdown"]
     assert (out / "accuracy.json").is_file()
+
+
+def test_a_tiny_vod_part_scores_every_checkpoint_on_its_test_world(tmp_path):
+    """The VoD part on a few frames (one training step a run), one world and a test world: the test world's data
+    is generated with its own settings over the layout's, and every row of the controls table is scored on its
+    held-out clips (the same rows, seeds and run folders as the world's own table)."""
+    from m3det.engine.bench_accuracy import run_accuracy
+
+    steps = ["training.epochs=1", "training.stage2_epochs=1", "training.max_steps=1", "training.eval_batch_size=1",
+             "cache.dtype=float32"]
+    acc = load_accuracy_config(None, ["seeds=1", "vod.worlds=[0]", "vod.detectors=[radar_only]", "tj4d=null",
+                                      "vod.synth={clips: 3, frames: 6, image_width: 320, image_height: 200}",
+                                      "vod.test={seed: 7, synth: {clips: 4, val_fraction: 0.75}}"])
+    acc = acc.model_copy(update={"vod": acc.vod.model_copy(update={"overrides": [*acc.vod.overrides, *steps]})})
+    out = tmp_path / "acc"
+    figs = run_accuracy(acc, out, progress=False)
+    clips = json.loads((out / "data_vod_test7" / "clips.json").read_text())["clips"]
+    assert len(clips) == 4 and sum(c["split"] == "val" for c in clips) == 3
+    test = figs["vod"]["radar_only"]["test"]
+    assert (test["seed"], test["clips"], list(test["worlds"])) == (7, 3, ["0"])
+    own = figs["vod"]["radar_only"]["worlds"]["0"]["ablation"]["rows"]
+    scored = test["worlds"]["0"]["ablation"]["rows"]
+    assert [(r["name"], r["seeds"], r["run_dirs"]) for r in scored] == [(r["name"], r["seeds"], r["run_dirs"])
+                                                                         for r in own]
+    assert [r["name"] for r in scored] == ["stage1", "stage1_tracked", "finetune", "no_history", "shuffled", "stage2"]
+    val_ids = sorted(i for c in clips if c["split"] == "val" for i in c["frames"])
+    folder = out / "vod_radar_only" / "test7"
+    for sub in ["stage1_val_detections", "tracked/stage1_tracked",
+                *[f"runs/{r}/seed0/val_detections" for r in ("finetune", "no_history", "shuffled", "stage2")]]:
+        assert sorted(p.stem for p in (folder / sub).glob("*.txt")) == val_ids, sub
+    assert set(test["over_worlds"]["controls"]) == {"stage1", "stage1_tracked", "finetune", "no_history", "shuffled"}
+    assert "### Scored on the test world (synthetic seed 7: 3 validation clips that no run trained on)" in \
+        figs["markdown"] and "#### World 0's checkpoints" in figs["markdown"]
