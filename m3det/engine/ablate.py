@@ -35,8 +35,8 @@ from m3det.errors import ConfigError, DataError
 from m3det.io import atomic_write_json
 
 __all__ = ["ABLATIONS_FILE", "Variant", "AblationTable", "load_tables", "figures_from_score", "VariantResult",
-           "AblationReport", "run_ablation", "score_on", "format_table", "mean_std", "gain_needed", "beats",
-           "tracked_detections_dir"]
+           "AblationReport", "run_ablation", "score_on", "eval_key", "format_table", "mean_std", "gain_needed",
+           "beats", "tracked_detections_dir"]
 
 ABLATIONS_FILE = PRESETS_DIR / "ablations.yaml"
 """The default table definitions."""
@@ -301,19 +301,32 @@ def _train_runs(runs: list[_Run], data: Path, device: str | None, progress: bool
                 print(f"ablate: trained {futures[f].run_dir} ({done_count}/{len(todo)})", file=sys.stderr)
 
 
+def eval_key(cfg: Config, checkpoint: Path, val_ids: Sequence[str]) -> dict:
+    """What a checkpoint's figures depend on: the checkpoint file (path, size, modification time: a run retrained
+    into the same folder is another file), the config it is run with and the frames it is run over."""
+    import hashlib
+
+    st = checkpoint.stat()
+    return {"checkpoint": str(checkpoint.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+            "config": hashlib.sha1(config_mod.dump(cfg).encode()).hexdigest(),
+            "frames": hashlib.sha1("\n".join(val_ids).encode()).hexdigest()}
+
+
 def _evaluate_checkpoint(cfg: Config, checkpoint: Path, ds, val_ids: list[str], device: str | None,
                          det_dir: Path, saved: Path, progress: bool, desc: str) -> dict:
-    """Figures of ``checkpoint`` run over ``val_ids`` (detection files in ``det_dir``); kept in ``saved`` and read
-    back from there while it names the same checkpoint, so a continued benchmark does not run it again."""
+    """Figures of ``checkpoint`` run over ``val_ids`` (detection files in ``det_dir``); kept in ``saved`` with their
+    :func:`eval_key` and read back from there while the key and the files hold, so a continued benchmark does not
+    run a checkpoint twice."""
     from m3det.engine.distributed import init_distributed, shutdown
     from m3det.engine.evaluate import evaluate_split
     from m3det.engine.restore import restore_model
 
     import json
 
-    if saved.exists():
+    key = eval_key(cfg, checkpoint, val_ids)
+    if saved.exists() and det_dir.is_dir():
         prev = json.loads(saved.read_text())
-        if prev.get("checkpoint") == str(checkpoint.resolve()):
+        if prev.get("key") == key:
             return prev["figures"]
     ctx = init_distributed(device)
     try:
@@ -323,7 +336,7 @@ def _evaluate_checkpoint(cfg: Config, checkpoint: Path, ds, val_ids: list[str], 
     finally:
         shutdown(ctx)
     figs = figures_from_score(report.score.result, cfg.evaluation.protocol)
-    atomic_write_json(saved, {"checkpoint": str(checkpoint.resolve()), "figures": figs})
+    atomic_write_json(saved, {"key": key, "figures": figs})
     return figs
 
 
@@ -331,6 +344,37 @@ def _evaluate_stage1(cfg: Config, checkpoint: Path, ds, val_ids: list[str], devi
                      progress: bool) -> dict:
     return _evaluate_checkpoint(cfg, checkpoint, ds, val_ids, device, out / "stage1_val_detections",
                                 out / "stage1_eval.json", progress, "eval stage 1")
+
+
+def _row_sets(table: AblationTable, v: Variant) -> list[str]:
+    """A row's own ``--set`` values, after the command's: the table's ``base`` (stage-2 rows), then the row's."""
+    return [*(table.base if v.kind == "stage2" else []), *v.set]
+
+
+def _run_sets(v: Variant, seed: int, stage2_epochs: int) -> list[str]:
+    """The values one trained run of a row adds last: its seed and, for control (a), stage 2's epoch count."""
+    return [f"training.seed={seed}", *([f"training.epochs={stage2_epochs}"] if v.kind == "stage1_finetune" else [])]
+
+
+def _open_val_split(stage1: Path, data: Path, overrides: list[str]):
+    """``(cfg1, dataset, val_ids)``: stage 1's config with the command's overrides (its thread count set), the
+    dataset as stage 1 reads it, the validation split's frames.
+
+    Raises:
+        DataError: the split lists no frames.
+    """
+    from m3det.data.pipeline import Pipeline
+    from m3det.data.registry import open_dataset
+    from m3det.engine.restore import checkpoint_config
+
+    cfg1 = checkpoint_config(stage1, overrides)
+    if cfg1.training.num_threads:
+        torch.set_num_threads(cfg1.training.num_threads)
+    ds = open_dataset(data, cfg1, load_images=Pipeline(cfg1, train=False).use_camera)
+    val_ids = ds.frame_ids(cfg1.training.val_split)
+    if not val_ids:
+        raise DataError(ds.root, f"split {cfg1.training.val_split!r} lists no frames")
+    return cfg1, ds, val_ids
 
 
 def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: str | Path,
@@ -349,8 +393,6 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
     Raises:
         ConfigError: neither ``stage1`` nor ``config``; a row's overrides do not validate.
     """
-    from m3det.data.pipeline import Pipeline
-    from m3det.data.registry import open_dataset
     from m3det.engine.cache import Stage2Cache, run_cache
     from m3det.engine.restore import checkpoint_config
 
@@ -364,13 +406,7 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
         _train_or_resume(cfg1, data, out / "stage1", "stage1", device, progress)
         stage1 = out / "stage1" / "checkpoints" / "best.pt"
     stage1 = Path(stage1)
-    cfg1 = checkpoint_config(stage1, overrides)
-    if cfg1.training.num_threads:
-        torch.set_num_threads(cfg1.training.num_threads)
-    ds = open_dataset(data, cfg1, load_images=Pipeline(cfg1, train=False).use_camera)
-    val_ids = ds.frame_ids(cfg1.training.val_split)
-    if not val_ids:
-        raise DataError(ds.root, f"split {cfg1.training.val_split!r} lists no frames")
+    cfg1, ds, val_ids = _open_val_split(stage1, data, overrides)
     n_seeds = seeds or table.seeds
 
     caches: dict[int, Path] = {}
@@ -393,8 +429,8 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
     if any(v.kind in untrained for v in table.variants):  # first: a bad split fails before any training
         stage1_eval = _evaluate_stage1(cfg1, stage1, ds, val_ids, device, out, progress)
     stage1_figures = {v.name: stage1_eval if v.kind == "stage1" else
-                      _score_stage1_tracked(v.name, checkpoint_config(stage1, overrides + list(v.set)), ds, val_ids,
-                                            out)
+                      _score_stage1_tracked(v.name, checkpoint_config(stage1, overrides + _row_sets(table, v)), ds,
+                                            val_ids, out)
                       for v in table.variants if v.kind in untrained}
     planned: dict[str, list[_Run]] = {}
     for v in table.variants:
@@ -402,15 +438,14 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
             continue
         for seed in range(n_seeds):
             run_dir = out / "runs" / v.name / f"seed{seed}"
+            row, run_sets = _row_sets(table, v), _run_sets(v, seed, cfg1.training.stage2_epochs)
             if v.kind == "stage2":
-                row = list(table.base) + list(v.set)
                 cache = cache_for(row)
-                cfg = Stage2Cache(cache).config_with(overrides + row + [f"training.seed={seed}"])
-                run = _Run(cfg, run_dir, "stage2", seed, cache=cache)
+                run = _Run(Stage2Cache(cache).config_with(overrides + row + run_sets), run_dir, "stage2", seed,
+                           cache=cache)
             else:  # control (a): stage 1 trained on for stage 2's epoch count
-                cfg = checkpoint_config(stage1, overrides + list(v.set) + [
-                    f"training.seed={seed}", f"training.epochs={cfg1.training.stage2_epochs}"])
-                run = _Run(cfg, run_dir, "stage1", seed, init=stage1)
+                run = _Run(checkpoint_config(stage1, overrides + row + run_sets), run_dir, "stage1", seed,
+                           init=stage1)
             planned.setdefault(v.name, []).append(run)
     _train_runs([r for runs in planned.values() for r in runs], data, device, progress, jobs)
 
@@ -433,48 +468,58 @@ def score_on(report: AblationReport, data: str | Path, out: str | Path, override
     other data, ``data``: a test set that none of its runs trained on and none of its settings were chosen on.
 
     Each row is scored as on its own data: stage 1 (``OUT/stage1_val_detections``), its detections tracked with
-    the row's config (``stage1_tracked``), every trained row's ``last.pt`` streamed with the row's config
-    (``OUT/runs/<row>/seed<s>``). The config is the checkpoint's with ``overrides`` and the row's ``set``
-    applied again, as :func:`run_ablation` built it to train: a run trained before the recipe changed is scored
-    with today's. Figures are kept in ``OUT`` (a continued benchmark does not run a checkpoint twice).
+    the row's config (``stage1_tracked``), every trained row's ``last.pt`` streamed (``OUT/runs/<row>/seed<s>``).
+    A run's config is rebuilt as :func:`run_ablation` built it to train (the command's ``overrides``, the row's
+    values, the run's seed): a run trained before the recipe changed is scored with today's, and says so on
+    stderr. One dataset serves every row (opened as stage 1 reads it). Figures are kept in ``OUT`` with what they
+    depend on (:func:`eval_key`), so a continued benchmark does not run a checkpoint twice.
     Returns the report of the same rows, seeds and run folders with these figures.
     """
-    from m3det.data.pipeline import Pipeline
-    from m3det.data.registry import open_dataset
     from m3det.engine.restore import checkpoint_config
     from m3det.engine.run_dir import RunDir
 
-    out = Path(out)
-    overrides = list(overrides)
+    out, overrides = Path(out), list(overrides)
     stage1 = Path(report.stage1_checkpoint)
-    cfg1 = checkpoint_config(stage1, overrides)
-    if cfg1.training.num_threads:
-        torch.set_num_threads(cfg1.training.num_threads)
-    ds = open_dataset(Path(data), cfg1, load_images=Pipeline(cfg1, train=False).use_camera)
-    ids = ds.frame_ids(cfg1.training.val_split)
-    if not ids:
-        raise DataError(ds.root, f"split {cfg1.training.val_split!r} lists no frames")
-    stage1_figures = _evaluate_stage1(cfg1, stage1, ds, ids, device, out, progress)
+    cfg1, ds, ids = _open_val_split(stage1, Path(data), overrides)
+    kinds = {r.variant.kind for r in report.results}
+    stage1_figures = _evaluate_stage1(cfg1, stage1, ds, ids, device, out, progress) \
+        if kinds & {"stage1", "stage1_tracked"} else None
     results = []
     for r in report.results:
         v = r.variant
-        row = [*overrides, *report.table.base, *v.set] if v.kind == "stage2" else [*overrides, *v.set]
+        row = [*overrides, *_row_sets(report.table, v)]
         if v.kind == "stage1":
             figures = [stage1_figures]
         elif v.kind == "stage1_tracked":
             figures = [_score_stage1_tracked(v.name, checkpoint_config(stage1, row), ds, ids, out)]
         else:
             figures = []
-            for run_dir in map(Path, r.run_dirs):
+            for seed, run_dir in zip(r.seeds, map(Path, r.run_dirs)):
                 ckpt = RunDir(run_dir).last
+                cfg = checkpoint_config(ckpt, [*row, *_run_sets(v, seed, cfg1.training.stage2_epochs)])
+                changed = _changed_keys(checkpoint_config(ckpt), cfg, ignore=("training.num_threads",))
+                if changed:
+                    print(f"score_on: {run_dir} is scored with today's settings of {', '.join(changed)}, not the "
+                          f"ones it trained with", file=sys.stderr)
                 dest = out / "runs" / v.name / run_dir.name
-                figures.append(_evaluate_checkpoint(checkpoint_config(ckpt, row), ckpt, ds, ids, device,
-                                                    dest / "val_detections", dest / "eval.json", progress,
-                                                    f"eval {v.name} {run_dir.name}"))
+                figures.append(_evaluate_checkpoint(cfg, ckpt, ds, ids, device, dest / "val_detections",
+                                                    dest / "eval.json", progress, f"eval {v.name} {run_dir.name}"))
         results.append(VariantResult(v, list(r.seeds), figures, list(r.run_dirs)))
     scored = AblationReport(report.table_name, report.table, results, report.stage1_checkpoint, report.protocol)
     atomic_write_json(out / f"{report.table_name}.json", scored.as_dict())
     return scored
+
+
+def _changed_keys(a: Config, b: Config, ignore: Sequence[str] = ()) -> list[str]:
+    """The dotted keys whose values differ between two configs (``ignore``: keys not worth a word)."""
+    def flat(d: dict, prefix: str = "") -> dict:
+        items: dict = {}
+        for k, v in d.items():
+            items.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return items
+
+    fa, fb = flat(a.model_dump()), flat(b.model_dump())
+    return [k for k in sorted(set(fa) | set(fb)) if fa.get(k) != fb.get(k) and k not in ignore]
 
 
 def _cache_finished(root: Path) -> bool:

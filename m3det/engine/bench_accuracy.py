@@ -33,8 +33,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from m3det.errors import ConfigError
 
-__all__ = ["AccuracyConfig", "load_accuracy_config", "run_accuracy", "tj4d_table", "world_dir", "over_worlds",
-           "format_over_worlds"]
+__all__ = ["AccuracyConfig", "HeldOutWorld", "load_accuracy_config", "run_accuracy", "tj4d_table", "world_dir",
+           "held_out_data_dir", "over_worlds", "format_over_worlds"]
 
 HELP = "the long accuracy benchmark: both stage-1 detectors with and without stage 2 and the controls over seeds, " \
        "and a TJ4D-layout run (Table III layout)"
@@ -50,7 +50,7 @@ def _no_seed_key(synth: dict[str, Any], where: str) -> dict[str, Any]:
     return synth
 
 
-class TestWorld(_Strict):
+class HeldOutWorld(_Strict):
     """A synthetic world that no run trains on: every checkpoint of every world is also scored on its validation
     clips (:func:`m3det.engine.ablate.score_on`), which a world's settings were not chosen on either."""
 
@@ -72,7 +72,8 @@ class LayoutRun(_Strict):
     """The synthetic seeds of the worlds the layout's tables run on, each with its own data and stage 1."""
     detectors: list[str] = Field(default_factory=lambda: ["camera_radar"])
     overrides: list[str] = Field(default_factory=list)
-    test: TestWorld | None = None
+    test: HeldOutWorld | None = None
+    """A world no run trains on, on whose held-out clips every world's checkpoints are also scored (VoD only)."""
 
     @field_validator("synth")
     @classmethod
@@ -88,9 +89,17 @@ class LayoutRun(_Strict):
 
     @model_validator(mode="after")
     def _test_is_another_world(self) -> "LayoutRun":
-        if self.test is not None and self.test.seed in self.worlds:
+        if self.test is None:
+            return self
+        if self.test.seed in self.worlds:
             raise ValueError(f"test.seed {self.test.seed} is one of the worlds {self.worlds}: a test world is one "
-                             f"that no run trains on")
+                             f"that no run trains on (set another test.seed, or test: null)")
+        from m3det.data.synthetic.config import load_synth_config
+
+        try:  # now, not after the training worlds' data
+            load_synth_config({**self.synth, **self.test.synth, "seed": self.test.seed}, source="test.synth")
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
         return self
 
 
@@ -101,10 +110,10 @@ class AccuracyConfig(_Strict):
     vod: LayoutRun
     tj4d: LayoutRun | None = None
 
-    @field_validator("tj4d")
+    @field_validator("tj4d", mode="before")
     @classmethod
-    def _no_tj4d_test(cls, tj4d: LayoutRun | None) -> LayoutRun | None:
-        if tj4d is not None and tj4d.test is not None:
+    def _no_tj4d_test(cls, tj4d: Any) -> Any:
+        if isinstance(tj4d, dict) and tj4d.get("test") is not None:
             raise ValueError("a test world is run for the VoD layout only (the TJ4D part is a figure for scale)")
         return tj4d
 
@@ -152,6 +161,11 @@ def world_dir(out: Path, name: str, world: int) -> Path:
     """``OUT/name`` for world 0 (the folder a one-world benchmark used, so a longer ``worlds`` list continues it),
     ``OUT/name_w<world>`` for the others."""
     return out / (name if world == 0 else f"{name}_w{world}")
+
+
+def held_out_data_dir(out: Path, seed: int) -> Path:
+    """``OUT/data_vod_test<seed>``: the test world's data (a world's scores there: ``<world folder>/test<seed>``)."""
+    return out / f"data_vod_test{seed}"
 
 
 def _data(root: Path, synth: dict, seed: int) -> Path:
@@ -332,6 +346,28 @@ def _tj4d_rows(report: Any, out: Path, ds, cfg) -> dict[str, list[dict]]:
             "Stage 1 + M3": [_rescore(RunDir(Path(d)).val_detections, ds, cfg) for d in by_name["stage2"].run_dirs]}
 
 
+def _score_test_world(reports: dict[int, Any], layout: LayoutRun, out: Path, det: str, sets: list[str],
+                      device: str | None, progress: bool) -> tuple[dict, list[str]]:
+    """One detector's tables (``{world: AblationReport}``) scored on ``layout.test``'s held-out clips (its data
+    generated when missing, ``test.synth`` over the layout's ``synth``): ``({"seed", "clips", "worlds": {"w":
+    {"ablation"}}, "over_worlds"}, markdown lines)``."""
+    from m3det.engine.ablate import format_table, score_on
+
+    test = layout.test
+    data = _data(held_out_data_dir(out, test.seed), {**layout.synth, **test.synth}, test.seed)
+    clips = _held_out_clips(data)
+    tested = {w: score_on(r, data, world_dir(out, f"vod_{det}", w) / f"test{test.seed}", sets, device=device,
+                          progress=progress) for w, r in reports.items()}
+    summary = over_worlds(tested)
+    md = [f"### Scored on the test world (synthetic seed {test.seed}: {clips} validation clips that no run trained "
+          f"on)", ""]
+    for w, r in tested.items():
+        md += [f"#### World {w}'s checkpoints", "", format_table(r), ""]
+    md += ["#### Over the worlds", "", format_over_worlds(summary, next(iter(tested.values())).table), ""]
+    return {"seed": test.seed, "clips": clips, "worlds": {str(w): {"ablation": r.as_dict()} for w, r in tested.items()},
+            "over_worlds": summary}, md
+
+
 def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None, progress: bool = True,
                  jobs: int = 1) -> dict:
     """Run the benchmark into ``out``; returns the figures (also ``out/accuracy.json``) with ``markdown``:
@@ -344,7 +380,7 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
     ``jobs``: trained runs at a time (:func:`m3det.engine.ablate.run_ablation`)."""
     from m3det.config import load as load_config
     from m3det.data.registry import open_dataset
-    from m3det.engine.ablate import format_table, load_tables, run_ablation, score_on
+    from m3det.engine.ablate import format_table, load_tables, run_ablation
     from m3det.io import atomic_write_json, atomic_write_text
 
     out = Path(out)
@@ -360,9 +396,6 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
 
     controls = load_tables()["controls"]
     vod_data = {w: _data(world_dir(out, "data_vod", w), acc.vod.synth, w) for w in acc.vod.worlds}
-    test = acc.vod.test
-    test_data = None if test is None else _data(out / f"data_vod_test{test.seed}", {**acc.vod.synth, **test.synth},
-                                                test.seed)
     for det in acc.vod.detectors:
         sets = [*acc.sets(acc.vod), f"model.detector={det}"]
         reports = {w: run_ablation("controls", controls, data, world_dir(out, f"vod_{det}", w),
@@ -375,18 +408,10 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
         for w, r in reports.items():
             md += [*heading(acc.vod, w), format_table(r), ""]
         md += [*pooled_heading(acc.vod), format_over_worlds(summary, controls), ""]
-        if test_data is not None:
-            tested = {w: score_on(r, test_data, world_dir(out, f"vod_{det}", w) / f"test{test.seed}", sets,
-                                  device=device, progress=progress) for w, r in reports.items()}
-            test_summary = over_worlds(tested)
-            figures["vod"][det]["test"] = {"seed": test.seed, "clips": _held_out_clips(test_data),
-                                           "worlds": {str(w): {"ablation": r.as_dict()} for w, r in tested.items()},
-                                           "over_worlds": test_summary}
-            md += [f"### Scored on the test world (synthetic seed {test.seed}: {_held_out_clips(test_data)} "
-                   f"validation clips that no run trained on)", ""]
-            for w, r in tested.items():
-                md += [f"#### World {w}'s checkpoints", "", format_table(r), ""]
-            md += [format_over_worlds(test_summary, controls), ""]
+        if acc.vod.test is not None:
+            figures["vod"][det]["test"], test_md = _score_test_world(reports, acc.vod, out, det, sets, device,
+                                                                     progress)
+            md += test_md
     if acc.tj4d is not None:
         sets = acc.sets(acc.tj4d)
         cfg = load_config(acc.tj4d.preset, sets)

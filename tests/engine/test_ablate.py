@@ -286,11 +286,15 @@ def test_tracker_only_rows_train_nothing_and_track_with_their_own_settings(tmp_p
 
 
 def test_score_on_repeats_the_tables_figures_on_its_own_data_and_scores_a_test_world(tmp_path_factory, tmp_path,
-                                                                                     monkeypatch):
+                                                                                     monkeypatch, capfd):
     """:func:`score_on`: every row's checkpoint scored on other data. On the ablation's own data it repeats the
-    table's figures exactly (the trainer's last validation is its ``last.pt``); on a test world it writes detection
-    files for that world's validation frames, with each row's config and the command's overrides applied again;
-    scored twice, it evaluates nothing the second time."""
+    table's detection files byte for byte; on a test world it writes detection files for that world's validation
+    frames, each row's config rebuilt as it was trained (the command's overrides, then the table's base and the
+    row's values) and a changed setting named on stderr; scored again, it evaluates only a checkpoint that
+    changed."""
+    import os
+
+    import m3det.engine.evaluate
     from m3det.data.registry import open_dataset
     from m3det.data.synthetic.config import SynthConfig
     from m3det.data.synthetic.generate import generate
@@ -300,9 +304,12 @@ def test_score_on_repeats_the_tables_figures_on_its_own_data_and_scores_a_test_w
     from stage2_setup import SYNTH
 
     world = make_world(tmp_path_factory.getbasetemp() / "stage2")
-    table = AblationTable(title="t", layout="controls", reference="s2", columns=["Model"], variants=[
+    tiny = load_config("tiny")
+    assert (tiny.tracking.continuation.enabled, tiny.tracking.max_age, tiny.model.stage2.num_frames) == (False, 2, 3)
+    table = AblationTable(title="t", layout="controls", reference="s2", columns=["Model"],
+                          base=["training.lr=0.0005"], variants=[
         Variant(name="stage1", kind="stage1", marks=["stage 1"]),
-        Variant(name="tracked", kind="stage1_tracked", marks=["tracked"], set=["tracking.continuation.enabled=true"]),
+        Variant(name="tracked", kind="stage1_tracked", marks=["tracked"], set=["tracking.continuation.enabled=false"]),
         Variant(name="ft", kind="stage1_finetune", marks=["(a)"]),
         Variant(name="b", kind="stage2", marks=["(b)"], set=["model.stage2.num_frames=1"]),
         Variant(name="s2", kind="stage2", marks=["stage 2"])])
@@ -322,37 +329,63 @@ def test_score_on_repeats_the_tables_figures_on_its_own_data_and_scores_a_test_w
         assert files and sum(len(f.read_text().splitlines()) for f in files) > 0, mine
         assert [f.name for f in sorted((tmp_path / "own" / mine).glob("*.txt"))] == [f.name for f in files]
         assert all((tmp_path / "own" / mine / f.name).read_bytes() == f.read_bytes() for f in files), mine
+    assert "score_on:" not in capfd.readouterr().err  # rebuilt as trained: nothing changed
 
     other = tmp_path / "test_world"
     generate(SynthConfig(**{**SYNTH, "seed": 5, "frames": 7, "clip_id_gap": 40}), other, overwrite=True)
-    val_ids = open_dataset(other, load_config("tiny")).frame_ids("val")
-    assert val_ids and not set(val_ids) & set(open_dataset(world.data, load_config("tiny")).frame_ids("val"))
+    val_ids = open_dataset(other, tiny).frame_ids("val")
+    assert val_ids and not set(val_ids) & set(open_dataset(world.data, tiny).frame_ids("val"))
     seen = []
-    real = ablate._evaluate_checkpoint
+    real_eval, real_track = ablate._evaluate_checkpoint, ablate._score_stage1_tracked
 
-    def spy(cfg, checkpoint, ds, ids, *args):
+    def spy_eval(cfg, checkpoint, ds, ids, *args):
         seen.append((Path(checkpoint).parent.parent.parent.name, cfg.model.stage2.num_frames,
-                     cfg.tracking.continuation.enabled))
+                     cfg.tracking.continuation.enabled, cfg.tracking.max_age, cfg.training.lr))
         assert ds.root == other and ids == val_ids
-        return real(cfg, checkpoint, ds, ids, *args)
+        return real_eval(cfg, checkpoint, ds, ids, *args)
 
-    monkeypatch.setattr(ablate, "_evaluate_checkpoint", spy)
-    tested = score_on(report, other, tmp_path / "test", [*over, "tracking.continuation.enabled=true"],
-                      progress=False)
-    n = load_config("tiny").model.stage2.num_frames
-    assert seen[1:] == [("ft", n, True), ("b", 1, True), ("s2", n, True)]  # seen[0]: stage 1
+    def spy_track(name, cfg, ds, ids, out):
+        seen.append((name, cfg.model.stage2.num_frames, cfg.tracking.continuation.enabled, cfg.tracking.max_age,
+                     cfg.training.lr))
+        return real_track(name, cfg, ds, ids, out)
+
+    monkeypatch.setattr(ablate, "_evaluate_checkpoint", spy_eval)
+    monkeypatch.setattr(ablate, "_score_stage1_tracked", spy_track)
+    later = [*over, "tracking.continuation.enabled=true", "tracking.max_age=5"]  # the recipe changed since
+    tested = score_on(report, other, tmp_path / "test", later, progress=False)
+    # the row's values come after the command's (the tracked row keeps its own switch); the base is the stage-2 rows'
+    lr = tiny.training.lr
+    assert lr != 0.0005 and seen[1:] == [("tracked", 3, False, 5, lr), ("ft", 3, True, 5, lr),
+                                         ("b", 1, True, 5, 0.0005), ("s2", 3, True, 5, 0.0005)]
+    err = capfd.readouterr().err
+    assert f"score_on: {tmp_path / 'abl' / 'runs' / 'ft' / 'seed0'} is scored with today's settings of " \
+           f"tracking.continuation.enabled, tracking.max_age, not the ones it trained with" in err
+    assert f"{tmp_path / 'abl' / 'runs' / 's2' / 'seed0'} is scored with today's settings of " \
+           f"tracking.continuation.enabled, tracking.max_age, not" in err
     for row, folder in [("stage1", "stage1_val_detections"), ("tracked", "tracked/tracked"),
                         ("ft", "runs/ft/seed0/val_detections"), ("b", "runs/b/seed0/val_detections"),
                         ("s2", "runs/s2/seed0/val_detections")]:
-        assert sorted(p.stem for p in (tmp_path / "test" / folder).glob("*.txt")) == val_ids, row
+        files = sorted((tmp_path / "test" / folder).glob("*.txt"))
+        assert [p.stem for p in files] == val_ids, row
+        assert sum(len(f.read_text().splitlines()) for f in files) > 0, row  # the test world's boxes, not none
     assert all(len(r.figures) == 1 and 0.0 <= r.values()[0] <= 100.0 for r in tested.results)
     assert json.loads((tmp_path / "test" / "t.json").read_text())["rows"][4]["figures"] == tested.results[4].figures
-    import m3det.engine.evaluate
 
-    def no_eval(*args, **kwargs):
-        raise AssertionError("a checkpoint already scored was run again")
+    evaluated = []
 
-    monkeypatch.setattr(m3det.engine.evaluate, "evaluate_split", no_eval)
-    again = score_on(report, other, tmp_path / "test", [*over, "tracking.continuation.enabled=true"],
-                     progress=False)
-    assert [r.figures for r in again.results] == [r.figures for r in tested.results]
+    def count_eval(model, ds, ids, cfg, device, det_dir, *args, **kwargs):
+        evaluated.append(Path(det_dir).relative_to(tmp_path / "test"))
+        return real_split(model, ds, ids, cfg, device, det_dir, *args, **kwargs)
+
+    real_split = m3det.engine.evaluate.evaluate_split
+    monkeypatch.setattr(m3det.engine.evaluate, "evaluate_split", count_eval)
+    again = score_on(report, other, tmp_path / "test", later, progress=False)
+    assert evaluated == [] and [r.figures for r in again.results] == [r.figures for r in tested.results]
+    s2 = tmp_path / "abl" / "runs" / "s2" / "seed0" / "checkpoints" / "last.pt"
+    st = s2.stat()
+    os.utime(s2, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # as a run retrained into the same folder
+    score_on(report, other, tmp_path / "test", later, progress=False)
+    assert evaluated == [Path("runs/s2/seed0/val_detections")]
+    score_on(report, other, tmp_path / "test", [*later, "tracking.max_age=6"], progress=False)  # another config
+    assert evaluated[1:] == [Path("stage1_val_detections"), *[Path(f"runs/{r}/seed0/val_detections")
+                                                              for r in ("ft", "b", "s2")]]

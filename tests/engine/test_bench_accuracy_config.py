@@ -76,12 +76,15 @@ def test_worlds_must_be_distinct_and_the_seed_is_not_a_synth_key():
 
 
 def test_the_test_world_is_no_training_world_and_vod_only():
-    with pytest.raises(ConfigError, match=r"vod: .*test.seed 1 is one of the worlds \[0, 1\]"):
+    with pytest.raises(ConfigError, match=r"vod: .*test.seed 1 is one of the worlds \[0, 1\].*another test.seed"):
         load_accuracy_config(None, ["vod.test={seed: 1}"])
     with pytest.raises(ConfigError, match=r"vod\.test\.synth: .*test\.seed"):
         load_accuracy_config(None, ["vod.test={seed: 7, synth: {seed: 7}}"])
-    with pytest.raises(ConfigError, match=r"tj4d: .*VoD layout only"):
-        load_accuracy_config(None, ["tj4d.test={seed: 7}"])
+    with pytest.raises(ConfigError, match=r"vod: .*test\.synth.*clipz"):  # at load, not after hours of training
+        load_accuracy_config(None, ["vod.test={seed: 7, synth: {clipz: 3}}"])
+    for seed in (7, 0):  # 0: one of the TJ4D worlds too; the layout is what is wrong
+        with pytest.raises(ConfigError, match=r"tj4d: .*VoD layout only"):
+            load_accuracy_config(None, [f"tj4d.test={{seed: {seed}}}"])
     with pytest.raises(ConfigError, match=r"vod\.test\.seed"):
         load_accuracy_config(None, ["vod.test={seed: -2}"])
     assert load_accuracy_config(None, ["vod.test=null"]).vod.test is None
@@ -236,6 +239,7 @@ def test_a_tiny_tj4d_part_runs_end_to_end_on_two_worlds(tmp_path):
     assert "### Over the worlds (each row's runs of every world)" in figs["markdown"]
     assert "| Stage 1 + track continuation |" in figs["markdown"]
     assert (out / "accuracy.json").is_file()
+    assert not (out / "data_vod_test100").exists()  # no VoD detector: no VoD test world to score on
 
 
 def test_a_tiny_vod_part_scores_every_checkpoint_on_its_test_world(tmp_path):
@@ -268,4 +272,10 @@ def test_a_tiny_vod_part_scores_every_checkpoint_on_its_test_world(tmp_path):
         assert sorted(p.stem for p in (folder / sub).glob("*.txt")) == val_ids, sub
     assert set(test["over_worlds"]["controls"]) == {"stage1", "stage1_tracked", "finetune", "no_history", "shuffled"}
     assert "### Scored on the test world (synthetic seed 7: 3 validation clips that no run trained on)" in \
-        figs["markdown"] and "#### World 0's checkpoints" in figs["markdown"]
+        figs["markdown"] and "#### World 0's checkpoints" in figs["markdown"] and "#### Over the worlds" in \
+        figs["markdown"]
+    # the layout's other settings (80 frames a clip in the shipped file: 6 here), the test world's own seed
+    assert all(len(c["frames"]) == 6 for c in clips)
+    first = sorted((out / "data_vod" / "radar" / "training" / "label_2").glob("*.txt"))[0].name
+    assert (out / "data_vod" / "radar" / "training" / "label_2" / first).read_text() != \
+        (out / "data_vod_test7" / "radar" / "training" / "label_2" / first).read_text()
