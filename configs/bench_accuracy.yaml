@@ -26,7 +26,7 @@ vod:
   # (same folders)
   worlds: [0, 1]
   # a third world that no run trains on: every checkpoint of both worlds is also scored on its 8 held-out clips
-  # (640 frames, against a world's own 3), which no setting was chosen on either (1-1.5 min a checkpoint on 1 CPU thread)
+  # (640 frames, against a world's own 3), which no setting was chosen on either (0.5-2 min a checkpoint, 1 thread)
   test: {seed: 100, synth: {clips: 9, val_fraction: 0.9}}
   detectors: [camera_radar, radar_only]
   overrides:
