@@ -269,27 +269,17 @@ def _exit_with_parent(parent: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def _train_runs(runs: list[_Run], data: Path, device: str | None, progress: bool, jobs: int) -> None:
-    """Train (or resume) every unfinished run; ``jobs > 1``: that many at a time, each in a fresh process (spawned:
-    nothing of this process's torch state is shared), without progress bars (one line per finished run instead).
-    At the first failure the runs not started are cancelled; the ones in flight finish (each is a resumable run),
-    then the failure is raised."""
-    import os
-
-    from m3det.engine.run_dir import RunDir
-
-    todo = [r for r in runs if not RunDir(r.run_dir).summary.exists()]
-    if jobs <= 1 or len(todo) <= 1:
-        for r in todo:
-            _train_or_resume(r.cfg, data, r.run_dir, r.stage, device, progress, cache=r.cache, init=r.init)
-        return
+def _in_processes(fn, calls: list[tuple], jobs: int, what: Sequence[str]) -> None:
+    """``fn(*args)`` for every ``args`` of ``calls``, ``jobs`` at a time, each in a fresh process (spawned: nothing
+    of this process's torch state is shared); one line on stderr per finished call (``what[i]`` names call i). At
+    the first failure the calls not started are cancelled; the ones in flight finish, then the failure is raised."""
     import multiprocessing
+    import os
     from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
                              initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
-        futures = {pool.submit(_train_or_resume, r.cfg, data, r.run_dir, r.stage, device, False, r.cache, r.init): r
-                   for r in todo}
+        futures = {pool.submit(fn, *args): i for i, args in enumerate(calls)}
         pending, done_count = set(futures), 0
         while pending:
             done, pending = wait(pending, return_when=FIRST_EXCEPTION)
@@ -298,7 +288,21 @@ def _train_runs(runs: list[_Run], data: Path, device: str | None, progress: bool
                     pool.shutdown(cancel_futures=True)
                     raise f.exception()
                 done_count += 1
-                print(f"ablate: trained {futures[f].run_dir} ({done_count}/{len(todo)})", file=sys.stderr)
+                print(f"ablate: {what[futures[f]]} ({done_count}/{len(calls)})", file=sys.stderr)
+
+
+def _train_runs(runs: list[_Run], data: Path, device: str | None, progress: bool, jobs: int) -> None:
+    """Train (or resume) every unfinished run; ``jobs > 1``: that many at a time (:func:`_in_processes`), without
+    progress bars (one line per finished run instead); each run is resumable, so a failure loses none."""
+    from m3det.engine.run_dir import RunDir
+
+    todo = [r for r in runs if not RunDir(r.run_dir).summary.exists()]
+    if jobs <= 1 or len(todo) <= 1:
+        for r in todo:
+            _train_or_resume(r.cfg, data, r.run_dir, r.stage, device, progress, cache=r.cache, init=r.init)
+        return
+    _in_processes(_train_or_resume, [(r.cfg, data, r.run_dir, r.stage, device, False, r.cache, r.init) for r in todo],
+                  jobs, [f"trained {r.run_dir}" for r in todo])
 
 
 def eval_key(cfg: Config, checkpoint: Path, val_ids: Sequence[str]) -> dict:
@@ -321,13 +325,10 @@ def _evaluate_checkpoint(cfg: Config, checkpoint: Path, ds, val_ids: list[str], 
     from m3det.engine.evaluate import evaluate_split
     from m3det.engine.restore import restore_model
 
-    import json
-
     key = eval_key(cfg, checkpoint, val_ids)
-    if saved.exists() and det_dir.is_dir():
-        prev = json.loads(saved.read_text())
-        if prev.get("key") == key:
-            return prev["figures"]
+    prev = _saved_figures(saved, det_dir, key)
+    if prev is not None:
+        return prev
     ctx = init_distributed(device)
     try:
         restored = restore_model(cfg, checkpoint, ctx.device)
@@ -338,6 +339,29 @@ def _evaluate_checkpoint(cfg: Config, checkpoint: Path, ds, val_ids: list[str], 
     figs = figures_from_score(report.score.result, cfg.evaluation.protocol)
     atomic_write_json(saved, {"key": key, "figures": figs})
     return figs
+
+
+def _saved_figures(saved: Path, det_dir: Path, key: dict) -> dict | None:
+    """The figures ``saved`` holds for ``key`` (None: none, another key, or the detection files are gone)."""
+    import json
+
+    if not (saved.exists() and det_dir.is_dir()):
+        return None
+    prev = json.loads(saved.read_text())
+    return prev["figures"] if prev.get("key") == key else None
+
+
+def _evaluate_in_process(cfg: Config, checkpoint: Path, data: Path, val_ids: list[str], device: str | None,
+                         det_dir: Path, saved: Path) -> None:
+    """:func:`_evaluate_checkpoint` in a worker process: its own thread count and dataset (opened as ``cfg``
+    reads it), figures left in ``saved``."""
+    from m3det.data.pipeline import Pipeline
+    from m3det.data.registry import open_dataset
+
+    if cfg.training.num_threads:
+        torch.set_num_threads(cfg.training.num_threads)
+    ds = open_dataset(data, cfg, load_images=Pipeline(cfg, train=False).use_camera)
+    _evaluate_checkpoint(cfg, checkpoint, ds, val_ids, device, det_dir, saved, False, "")
 
 
 def _evaluate_stage1(cfg: Config, checkpoint: Path, ds, val_ids: list[str], device: str | None, out: Path,
@@ -463,47 +487,59 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
 
 
 def score_on(report: AblationReport, data: str | Path, out: str | Path, overrides: Sequence[str] = (),
-             device: str | None = None, progress: bool = True) -> AblationReport:
+             device: str | None = None, progress: bool = True, jobs: int = 1) -> AblationReport:
     """A finished ablation's checkpoints (``report``, of :func:`run_ablation`) scored on the validation split of
     other data, ``data``: a test set that none of its runs trained on and none of its settings were chosen on.
 
     Each row is scored as on its own data: stage 1 (``OUT/stage1_val_detections``), its detections tracked with
-    the row's config (``stage1_tracked``), every trained row's ``last.pt`` streamed (``OUT/runs/<row>/seed<s>``).
+    the row's config (``stage1_tracked``), every trained run's ``last.pt`` streamed (``OUT/runs/<row>/seed<s>``).
     A run's config is rebuilt as :func:`run_ablation` built it to train (the command's ``overrides``, the row's
     values, the run's seed): a run trained before the recipe changed is scored with today's, and says so on
-    stderr. One dataset serves every row (opened as stage 1 reads it). Figures are kept in ``OUT`` with what they
-    depend on (:func:`eval_key`), so a continued benchmark does not run a checkpoint twice.
+    stderr. Figures are kept in ``OUT`` with what they depend on (:func:`eval_key`), so a continued benchmark
+    does not run a checkpoint twice. ``jobs > 1``: the trained runs' checkpoints that many at a time, each in its
+    own process (:func:`_in_processes`; the figures do not depend on it).
     Returns the report of the same rows, seeds and run folders with these figures.
     """
     from m3det.engine.restore import checkpoint_config
     from m3det.engine.run_dir import RunDir
 
-    out, overrides = Path(out), list(overrides)
+    out, data, overrides = Path(out), Path(data), list(overrides)
     stage1 = Path(report.stage1_checkpoint)
-    cfg1, ds, ids = _open_val_split(stage1, Path(data), overrides)
+    cfg1, ds, ids = _open_val_split(stage1, data, overrides)
+    planned: dict[str, list[tuple[Config, Path, Path]]] = {}  # row -> (config, checkpoint, output folder) per run
+    for r in report.results:
+        v = r.variant
+        if v.kind in ("stage1", "stage1_tracked"):
+            continue
+        for seed, run_dir in zip(r.seeds, map(Path, r.run_dirs)):
+            ckpt = RunDir(run_dir).last
+            cfg = checkpoint_config(ckpt, [*overrides, *_row_sets(report.table, v),
+                                           *_run_sets(v, seed, cfg1.training.stage2_epochs)])
+            changed = _changed_keys(checkpoint_config(ckpt), cfg, ignore=("training.num_threads",))
+            if changed:
+                print(f"score_on: {run_dir} is scored with today's settings of {', '.join(changed)}, not the "
+                      f"ones it trained with", file=sys.stderr)
+            planned.setdefault(v.name, []).append((cfg, ckpt, out / "runs" / v.name / run_dir.name))
+    todo = [(cfg, ckpt, data, ids, device, dest / "val_detections", dest / "eval.json")
+            for runs in planned.values() for cfg, ckpt, dest in runs
+            if _saved_figures(dest / "eval.json", dest / "val_detections", eval_key(cfg, ckpt, ids)) is None]
+    if jobs > 1 and len(todo) > 1:  # each leaves its figures saved: the loop below reads them back
+        _in_processes(_evaluate_in_process, todo, jobs, [f"scored {t[1]}" for t in todo])
     kinds = {r.variant.kind for r in report.results}
     stage1_figures = _evaluate_stage1(cfg1, stage1, ds, ids, device, out, progress) \
         if kinds & {"stage1", "stage1_tracked"} else None
     results = []
     for r in report.results:
         v = r.variant
-        row = [*overrides, *_row_sets(report.table, v)]
         if v.kind == "stage1":
             figures = [stage1_figures]
         elif v.kind == "stage1_tracked":
-            figures = [_score_stage1_tracked(v.name, checkpoint_config(stage1, row), ds, ids, out)]
+            row_cfg = checkpoint_config(stage1, [*overrides, *_row_sets(report.table, v)])
+            figures = [_score_stage1_tracked(v.name, row_cfg, ds, ids, out)]
         else:
-            figures = []
-            for seed, run_dir in zip(r.seeds, map(Path, r.run_dirs)):
-                ckpt = RunDir(run_dir).last
-                cfg = checkpoint_config(ckpt, [*row, *_run_sets(v, seed, cfg1.training.stage2_epochs)])
-                changed = _changed_keys(checkpoint_config(ckpt), cfg, ignore=("training.num_threads",))
-                if changed:
-                    print(f"score_on: {run_dir} is scored with today's settings of {', '.join(changed)}, not the "
-                          f"ones it trained with", file=sys.stderr)
-                dest = out / "runs" / v.name / run_dir.name
-                figures.append(_evaluate_checkpoint(cfg, ckpt, ds, ids, device, dest / "val_detections",
-                                                    dest / "eval.json", progress, f"eval {v.name} {run_dir.name}"))
+            figures = [_evaluate_checkpoint(cfg, ckpt, ds, ids, device, dest / "val_detections", dest / "eval.json",
+                                            progress, f"eval {v.name} {dest.name}")
+                       for cfg, ckpt, dest in planned[v.name]]
         results.append(VariantResult(v, list(r.seeds), figures, list(r.run_dirs)))
     scored = AblationReport(report.table_name, report.table, results, report.stage1_checkpoint, report.protocol)
     atomic_write_json(out / f"{report.table_name}.json", scored.as_dict())

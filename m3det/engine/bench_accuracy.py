@@ -347,7 +347,7 @@ def _tj4d_rows(report: Any, out: Path, ds, cfg) -> dict[str, list[dict]]:
 
 
 def _score_test_world(reports: dict[int, Any], layout: LayoutRun, out: Path, det: str, sets: list[str],
-                      device: str | None, progress: bool) -> tuple[dict, list[str]]:
+                      device: str | None, progress: bool, jobs: int) -> tuple[dict, list[str]]:
     """One detector's tables (``{world: AblationReport}``) scored on ``layout.test``'s held-out clips (its data
     generated when missing, ``test.synth`` over the layout's ``synth``): ``({"seed", "clips", "worlds": {"w":
     {"ablation"}}, "over_worlds"}, markdown lines)``."""
@@ -357,7 +357,7 @@ def _score_test_world(reports: dict[int, Any], layout: LayoutRun, out: Path, det
     data = _data(held_out_data_dir(out, test.seed), {**layout.synth, **test.synth}, test.seed)
     clips = _held_out_clips(data)
     tested = {w: score_on(r, data, world_dir(out, f"vod_{det}", w) / f"test{test.seed}", sets, device=device,
-                          progress=progress) for w, r in reports.items()}
+                          progress=progress, jobs=jobs) for w, r in reports.items()}
     summary = over_worlds(tested)
     md = [f"### Scored on the test world (synthetic seed {test.seed}: {clips} validation clips that no run trained "
           f"on)", ""]
@@ -377,7 +377,8 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
     pooled over the worlds), ``over_worlds`` :func:`over_worlds`'s summary; world keys are strings (JSON). With
     ``vod.test``, each detector's entry also holds ``"test": {"seed", "clips", "worlds": {"w": {"ablation"}},
     "over_worlds"}``: every world's checkpoints scored on the test world's held-out clips.
-    ``jobs``: trained runs at a time (:func:`m3det.engine.ablate.run_ablation`)."""
+    ``jobs``: trained runs (and test-world checkpoints) at a time (:func:`m3det.engine.ablate.run_ablation`,
+    :func:`m3det.engine.ablate.score_on`)."""
     from m3det.config import load as load_config
     from m3det.data.registry import open_dataset
     from m3det.engine.ablate import format_table, load_tables, run_ablation
@@ -410,7 +411,7 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
         md += [*pooled_heading(acc.vod), format_over_worlds(summary, controls), ""]
         if acc.vod.test is not None:
             figures["vod"][det]["test"], test_md = _score_test_world(reports, acc.vod, out, det, sets, device,
-                                                                     progress)
+                                                                     progress, jobs)
             md += test_md
     if acc.tj4d is not None:
         sets = acc.sets(acc.tj4d)
@@ -450,8 +451,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="auto (GPU when visible), cpu, cuda, ...")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--jobs", type=int, default=1, metavar="N",
-                        help="trained runs at a time, one process each (the benchmark's runs use 1 thread: N = the "
-                             "cores); default 1")
+                        help="trained runs (and test-world checkpoints) at a time, one process each (the "
+                             "benchmark's runs use 1 thread: N = the cores); default 1")
 
 
 def run(args: argparse.Namespace) -> int:

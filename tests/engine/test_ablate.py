@@ -323,8 +323,8 @@ def test_score_on_repeats_the_tables_figures_on_its_own_data_and_scores_a_test_w
     # not only the (untrained, near-zero) figures: every detection file is the one the table was scored from
     for mine, theirs in [("stage1_val_detections", tmp_path / "abl" / "stage1_val_detections"),
                          ("tracked/tracked", tmp_path / "abl" / "tracked" / "tracked"),
-                         *[(f"runs/{r}/seed0/val_detections", tmp_path / "abl" / "runs" / r / "seed0" / "val_detections")
-                           for r in ("ft", "b", "s2")]]:
+                         *[(f"runs/{r}/seed0/val_detections",
+                            tmp_path / "abl" / "runs" / r / "seed0" / "val_detections") for r in ("ft", "b", "s2")]]:
         files = sorted(theirs.glob("*.txt"))
         assert files and sum(len(f.read_text().splitlines()) for f in files) > 0, mine
         assert [f.name for f in sorted((tmp_path / "own" / mine).glob("*.txt"))] == [f.name for f in files]
@@ -369,6 +369,15 @@ def test_score_on_repeats_the_tables_figures_on_its_own_data_and_scores_a_test_w
         assert [p.stem for p in files] == val_ids, row
         assert sum(len(f.read_text().splitlines()) for f in files) > 0, row  # the test world's boxes, not none
     assert all(len(r.figures) == 1 and 0.0 <= r.values()[0] <= 100.0 for r in tested.results)
+    # two checkpoints at a time, each in its own spawned process: the same figures and files
+    par = score_on(report, other, tmp_path / "test_par", later, progress=False, jobs=2)
+    assert [r.figures for r in par.results] == [r.figures for r in tested.results]
+    assert "(3/3)" in capfd.readouterr().err  # the worker path scored the three trained runs
+    for r in ("ft", "b", "s2"):
+        one, two = (sorted((tmp_path / d / "runs" / r / "seed0" / "val_detections").glob("*.txt"))
+                    for d in ("test", "test_par"))
+        assert [f.name for f in one] == [f.name for f in two]
+        assert all(x.read_bytes() == y.read_bytes() for x, y in zip(one, two)), r
     assert json.loads((tmp_path / "test" / "t.json").read_text())["rows"][4]["figures"] == tested.results[4].figures
 
     evaluated = []
