@@ -271,7 +271,7 @@ def _exit_with_parent(parent: int) -> None:
 
 def _in_processes(fn, calls: list[tuple], jobs: int, what: Sequence[str]) -> None:
     """``fn(*args)`` for every ``args`` of ``calls``, ``jobs`` at a time, each in a fresh process (spawned: nothing
-    of this process's torch state is shared); one line on stderr per finished call (``what[i]`` names call i). At
+    of this process's torch state is shared); one line on stderr per finished call (``what[i]``, with a count). At
     the first failure the calls not started are cancelled; the ones in flight finish, then the failure is raised."""
     import multiprocessing
     import os
@@ -288,7 +288,7 @@ def _in_processes(fn, calls: list[tuple], jobs: int, what: Sequence[str]) -> Non
                     pool.shutdown(cancel_futures=True)
                     raise f.exception()
                 done_count += 1
-                print(f"ablate: {what[futures[f]]} ({done_count}/{len(calls)})", file=sys.stderr)
+                print(f"{what[futures[f]]} ({done_count}/{len(calls)})", file=sys.stderr)
 
 
 def _train_runs(runs: list[_Run], data: Path, device: str | None, progress: bool, jobs: int) -> None:
@@ -302,7 +302,7 @@ def _train_runs(runs: list[_Run], data: Path, device: str | None, progress: bool
             _train_or_resume(r.cfg, data, r.run_dir, r.stage, device, progress, cache=r.cache, init=r.init)
         return
     _in_processes(_train_or_resume, [(r.cfg, data, r.run_dir, r.stage, device, False, r.cache, r.init) for r in todo],
-                  jobs, [f"trained {r.run_dir}" for r in todo])
+                  jobs, [f"ablate: trained {r.run_dir}" for r in todo])
 
 
 def eval_key(cfg: Config, checkpoint: Path, val_ids: Sequence[str]) -> dict:
@@ -329,6 +329,7 @@ def _evaluate_checkpoint(cfg: Config, checkpoint: Path, ds, val_ids: list[str], 
     prev = _saved_figures(saved, det_dir, key)
     if prev is not None:
         return prev
+    saved.unlink(missing_ok=True)  # the files are rewritten now: an interrupted run must not leave them trusted
     ctx = init_distributed(device)
     try:
         restored = restore_model(cfg, checkpoint, ctx.device)
@@ -351,16 +352,16 @@ def _saved_figures(saved: Path, det_dir: Path, key: dict) -> dict | None:
     return prev["figures"] if prev.get("key") == key else None
 
 
-def _evaluate_in_process(cfg: Config, checkpoint: Path, data: Path, val_ids: list[str], device: str | None,
-                         det_dir: Path, saved: Path) -> None:
-    """:func:`_evaluate_checkpoint` in a worker process: its own thread count and dataset (opened as ``cfg``
-    reads it), figures left in ``saved``."""
+def _evaluate_in_process(cfg: Config, checkpoint: Path, cfg1: Config, data: Path, val_ids: list[str],
+                         device: str | None, det_dir: Path, saved: Path) -> None:
+    """:func:`_evaluate_checkpoint` in a worker process, figures left in ``saved``: the thread count and the
+    dataset are stage 1's (``cfg1``), as in the process that started it."""
     from m3det.data.pipeline import Pipeline
     from m3det.data.registry import open_dataset
 
-    if cfg.training.num_threads:
-        torch.set_num_threads(cfg.training.num_threads)
-    ds = open_dataset(data, cfg, load_images=Pipeline(cfg, train=False).use_camera)
+    if cfg1.training.num_threads:
+        torch.set_num_threads(cfg1.training.num_threads)
+    ds = open_dataset(data, cfg1, load_images=Pipeline(cfg1, train=False).use_camera)
     _evaluate_checkpoint(cfg, checkpoint, ds, val_ids, device, det_dir, saved, False, "")
 
 
@@ -495,9 +496,10 @@ def score_on(report: AblationReport, data: str | Path, out: str | Path, override
     the row's config (``stage1_tracked``), every trained run's ``last.pt`` streamed (``OUT/runs/<row>/seed<s>``).
     A run's config is rebuilt as :func:`run_ablation` built it to train (the command's ``overrides``, the row's
     values, the run's seed): a run trained before the recipe changed is scored with today's, and says so on
-    stderr. Figures are kept in ``OUT`` with what they depend on (:func:`eval_key`), so a continued benchmark
-    does not run a checkpoint twice. ``jobs > 1``: the trained runs' checkpoints that many at a time, each in its
-    own process (:func:`_in_processes`; the figures do not depend on it).
+    stderr. One dataset serves every row, opened as stage 1 reads it (in the worker processes too). Figures are
+    kept in ``OUT`` with what they depend on (:func:`eval_key`), so a continued benchmark does not run a
+    checkpoint twice. ``jobs > 1``: the trained runs' checkpoints that many at a time, each in its own process
+    (:func:`_in_processes`; the figures do not depend on it); stage 1 and the tracked rows run here.
     Returns the report of the same rows, seeds and run folders with these figures.
     """
     from m3det.engine.restore import checkpoint_config
@@ -520,11 +522,11 @@ def score_on(report: AblationReport, data: str | Path, out: str | Path, override
                 print(f"score_on: {run_dir} is scored with today's settings of {', '.join(changed)}, not the "
                       f"ones it trained with", file=sys.stderr)
             planned.setdefault(v.name, []).append((cfg, ckpt, out / "runs" / v.name / run_dir.name))
-    todo = [(cfg, ckpt, data, ids, device, dest / "val_detections", dest / "eval.json")
+    todo = [(cfg, ckpt, cfg1, data, ids, device, dest / "val_detections", dest / "eval.json")
             for runs in planned.values() for cfg, ckpt, dest in runs
             if _saved_figures(dest / "eval.json", dest / "val_detections", eval_key(cfg, ckpt, ids)) is None]
     if jobs > 1 and len(todo) > 1:  # each leaves its figures saved: the loop below reads them back
-        _in_processes(_evaluate_in_process, todo, jobs, [f"scored {t[1]}" for t in todo])
+        _in_processes(_evaluate_in_process, todo, jobs, [f"score_on: scored {t[1]}" for t in todo])
     kinds = {r.variant.kind for r in report.results}
     stage1_figures = _evaluate_stage1(cfg1, stage1, ds, ids, device, out, progress) \
         if kinds & {"stage1", "stage1_tracked"} else None

@@ -377,8 +377,8 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
     pooled over the worlds), ``over_worlds`` :func:`over_worlds`'s summary; world keys are strings (JSON). With
     ``vod.test``, each detector's entry also holds ``"test": {"seed", "clips", "worlds": {"w": {"ablation"}},
     "over_worlds"}``: every world's checkpoints scored on the test world's held-out clips.
-    ``jobs``: trained runs (and test-world checkpoints) at a time (:func:`m3det.engine.ablate.run_ablation`,
-    :func:`m3det.engine.ablate.score_on`)."""
+    ``jobs``: trained runs, and the trained runs' checkpoints on the test world, at a time
+    (:func:`m3det.engine.ablate.run_ablation`, :func:`m3det.engine.ablate.score_on`)."""
     from m3det.config import load as load_config
     from m3det.data.registry import open_dataset
     from m3det.engine.ablate import format_table, load_tables, run_ablation
@@ -451,8 +451,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="auto (GPU when visible), cpu, cuda, ...")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--jobs", type=int, default=1, metavar="N",
-                        help="trained runs (and test-world checkpoints) at a time, one process each (the "
-                             "benchmark's runs use 1 thread: N = the cores); default 1")
+                        help="trained runs (and their checkpoints scored on the test world) at a time, one "
+                             "process each (the benchmark's runs use 1 thread: N = the cores); default 1")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -369,10 +369,21 @@ def test_score_on_repeats_the_tables_figures_on_its_own_data_and_scores_a_test_w
         assert [p.stem for p in files] == val_ids, row
         assert sum(len(f.read_text().splitlines()) for f in files) > 0, row  # the test world's boxes, not none
     assert all(len(r.figures) == 1 and 0.0 <= r.values()[0] <= 100.0 for r in tested.results)
-    # two checkpoints at a time, each in its own spawned process: the same figures and files
+    # two checkpoints at a time, each in its own spawned process: the same figures and files; this process then
+    # reads the workers' figures back and evaluates only stage 1 itself (the patch does not reach the workers)
+    here = []
+    real_split = m3det.engine.evaluate.evaluate_split
+
+    def count_here(model, ds, ids, cfg, device, det_dir, *args, **kwargs):
+        here.append(Path(det_dir).name)
+        return real_split(model, ds, ids, cfg, device, det_dir, *args, **kwargs)
+
+    monkeypatch.setattr(m3det.engine.evaluate, "evaluate_split", count_here)
     par = score_on(report, other, tmp_path / "test_par", later, progress=False, jobs=2)
+    monkeypatch.setattr(m3det.engine.evaluate, "evaluate_split", real_split)
+    assert here == ["stage1_val_detections"]
     assert [r.figures for r in par.results] == [r.figures for r in tested.results]
-    assert "(3/3)" in capfd.readouterr().err  # the worker path scored the three trained runs
+    assert "score_on: scored" in (err := capfd.readouterr().err) and "(3/3)" in err  # the three trained runs
     for r in ("ft", "b", "s2"):
         one, two = (sorted((tmp_path / d / "runs" / r / "seed0" / "val_detections").glob("*.txt"))
                     for d in ("test", "test_par"))
