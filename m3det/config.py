@@ -746,6 +746,17 @@ def load(path: str | Path, overrides: Sequence[str] | None = None) -> Config:
     return load_dict(raw, overrides, source=str(p))
 
 
+def differences(a: Any, b: Any, path: str = "") -> list[str]:
+    """The dotted keys (under ``path``) whose values differ between two nested mappings, in ``a``'s key order
+    (then ``b``'s own keys); a key missing on one side differs."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for k in list(a) + [k for k in b if k not in a]:
+            out += differences(a.get(k), b.get(k), f"{path}.{k}" if path else str(k))
+        return out
+    return [] if a == b else [path]
+
+
 def dump(cfg: Config) -> str:
     """The fully resolved config as YAML (written beside every run for reproducibility)."""
     return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)

@@ -517,7 +517,8 @@ def score_on(report: AblationReport, data: str | Path, out: str | Path, override
             ckpt = RunDir(run_dir).last
             cfg = checkpoint_config(ckpt, [*overrides, *_row_sets(report.table, v),
                                            *_run_sets(v, seed, cfg1.training.stage2_epochs)])
-            changed = _changed_keys(checkpoint_config(ckpt), cfg, ignore=("training.num_threads",))
+            changed = sorted(k for k in config_mod.differences(checkpoint_config(ckpt).model_dump(), cfg.model_dump())
+                             if k != "training.num_threads")  # threads: how fast, not what
             if changed:
                 print(f"score_on: {run_dir} is scored with today's settings of {', '.join(changed)}, not the "
                       f"ones it trained with", file=sys.stderr)
@@ -546,18 +547,6 @@ def score_on(report: AblationReport, data: str | Path, out: str | Path, override
     scored = AblationReport(report.table_name, report.table, results, report.stage1_checkpoint, report.protocol)
     atomic_write_json(out / f"{report.table_name}.json", scored.as_dict())
     return scored
-
-
-def _changed_keys(a: Config, b: Config, ignore: Sequence[str] = ()) -> list[str]:
-    """The dotted keys whose values differ between two configs (``ignore``: keys not worth a word)."""
-    def flat(d: dict, prefix: str = "") -> dict:
-        items: dict = {}
-        for k, v in d.items():
-            items.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-        return items
-
-    fa, fb = flat(a.model_dump()), flat(b.model_dump())
-    return [k for k in sorted(set(fa) | set(fb)) if fa.get(k) != fb.get(k) and k not in ignore]
 
 
 def _cache_finished(root: Path) -> bool:

@@ -466,16 +466,6 @@ def run_cache(cfg: Config, checkpoint: str | Path, data_root: str | Path, out_di
 
 
 # ---------------------------------------------------------------------------------------------- reading
-def _first_difference(a, b, path: str) -> str | None:
-    if isinstance(a, dict) and isinstance(b, dict):
-        for k in list(a) + [k for k in b if k not in a]:
-            d = _first_difference(a.get(k), b.get(k), f"{path}.{k}")
-            if d is not None:
-                return d
-        return None
-    return None if a == b else path
-
-
 class Stage2Cache:
     """A finished cache, read-only.
 
@@ -562,7 +552,7 @@ class Stage2Cache:
             for output_only in ("continuation", "rescoring"):  # the stored records do not depend on them
                 d["tracking"].pop(output_only, None)
         for section in ("data", "model", "tracking"):
-            diff = _first_difference(mine[section], theirs[section], section)
+            diff = next(iter(config_mod.differences(mine[section], theirs[section], section)), None)
             if diff is not None:
                 raise ConfigError(f"{diff}: differs from the config the cache {self.root} was built with; rebuild "
                                   f"the cache (m3det cache) or train with its settings")

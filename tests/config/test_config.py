@@ -115,3 +115,16 @@ def test_pillar_size_and_distance_bins_are_validated():
         config.load("synthetic", ["model.radar.pillar_size=[0.2]"])
     with pytest.raises(ConfigError, match=r"evaluation\.distance_bins: .*strictly increasing"):
         config.load("synthetic", ["evaluation.distance_bins=[50, 25]"])
+
+
+def test_differences_names_every_differing_key_in_order():
+    from m3det.config import differences
+
+    a = {"x": 1, "s": {"p": [1, 2], "q": {"r": 0.5}}, "only_a": 3}
+    b = {"x": 1, "s": {"p": [1, 3], "q": {"r": 0.5}}, "only_b": None}
+    assert differences(a, b) == ["s.p", "only_a"]  # only_b is None on both sides (missing = None)
+    assert differences(a, {**b, "only_b": 4}) == ["s.p", "only_a", "only_b"]
+    assert differences(a["s"], b["s"], "s") == ["s.p"] and differences(a, a) == []
+    # two configs: what one --set changes, and nothing else
+    cfg, other = config.load("tiny"), config.load("tiny", ["tracking.max_age=7", "training.lr=0.123"])
+    assert sorted(differences(cfg.model_dump(), other.model_dump())) == ["tracking.max_age", "training.lr"]
