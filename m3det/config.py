@@ -38,7 +38,8 @@ __all__ = [
     "PRESETS_DIR",
 ]
 
-PRESETS_DIR = Path(__file__).resolve().parent.parent / "configs"
+PRESETS_DIR = Path(__file__).resolve().parent / "configs"
+"""The presets, inside the package so that an installed wheel carries them (``configs/`` in a checkout links here)."""
 
 
 class _Strict(BaseModel):

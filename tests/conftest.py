@@ -46,6 +46,26 @@ def tj4d_root(fixtures_dir: Path) -> Path:
     return fixtures_dir / "tj4d_sample"
 
 
+DEVKIT_MISSING = "the official VoD devkit (vod-tudelft + numba) is not installed"
+
+
+@pytest.fixture(scope="session")
+def has_devkit() -> bool:
+    """Whether the official VoD devkit (vod-tudelft + numba) imports; under CI its absence fails the test."""
+    from m3det.evaluation.devkit_oracle import devkit_available
+
+    if not devkit_available() and os.environ.get("CI", "").lower() == "true":
+        pytest.fail(DEVKIT_MISSING)
+    return devkit_available()
+
+
+@pytest.fixture(scope="session")
+def devkit(has_devkit):
+    """The official VoD devkit: the test is skipped without it (failed under CI)."""
+    if not has_devkit:
+        pytest.skip(DEVKIT_MISSING)
+
+
 @pytest.fixture(scope="module")
 def one_thread():
     """Run a module's tests with one torch thread (two threads are several times slower on a loaded 2-core box)."""

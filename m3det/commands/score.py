@@ -21,20 +21,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="add a breakdown by distance bin (evaluation.distance_bins) or lighting (repeatable)")
     parser.add_argument("--clips", metavar="FILE",
                         help="clip sidecar (clips.json) giving each clip's lighting, for --breakdown lighting")
+    parser.add_argument("--devkit", action="store_true",
+                        help="also score the files with the official VoD devkit (pip install vod-tudelft) and print "
+                             "both evaluators side by side (VoD protocol only)")
     add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     from m3det.cli import load_config
+    from m3det.errors import M3DetError
     from m3det.evaluation.scoring import score_folders
     from m3det.io import atomic_write_json
 
     protocol = args.protocol
     cfg = load_config(args, default=protocol or "vod")
     protocol = protocol or cfg.evaluation.protocol
+    if args.devkit:
+        from m3det.evaluation.devkit_oracle import check_devkit
+
+        if protocol != "vod":
+            raise M3DetError(f"--devkit: the official devkit scores the VoD protocol only (protocol is {protocol!r})")
+        check_devkit()  # before the scoring, not after it
     report = score_folders(args.gt, args.det, protocol, cfg.evaluation, args.breakdowns, clips=args.clips)
     print(report.table())
+    result = report.result
+    if args.devkit:
+        from m3det.evaluation.devkit_oracle import format_comparison, max_abs_difference, score_with_devkit
+
+        kit = score_with_devkit(args.gt, args.det)
+        print(format_comparison(result, kit))
+        result = {**result, "devkit": kit, "devkit_max_abs_difference": max_abs_difference(result, kit)}
     if args.json:
-        atomic_write_json(args.json, report.result)
+        atomic_write_json(args.json, result)
         print(f"wrote {args.json}")
     return 0

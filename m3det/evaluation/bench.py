@@ -123,7 +123,8 @@ def _best_time(fn, repeat: int) -> tuple[float, object]:
 
 def run(args: argparse.Namespace) -> int:
     from m3det.config import EvaluationConfig
-    from m3det.evaluation.devkit_oracle import devkit_available, run_devkit, write_devkit_detections
+    from m3det.evaluation.devkit_oracle import (devkit_available, max_abs_difference, run_devkit,
+                                                write_devkit_detections)
     from m3det.evaluation.scoring import score_folders
     from m3det.io import atomic_write_json
 
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
             kit_det = write_devkit_detections(det_dir, Path(tmp) / "det_devkit")
             run_devkit(warm_gt, write_devkit_detections(warm_det, Path(tmp) / "warm_devkit"))
             kit_s, kit = _best_time(lambda: run_devkit(gt_dir, kit_det), args.repeat)
-            diff = max(abs(kit[r][k] - report.result[r][k]) for r in kit for k in kit[r])
+            diff = max_abs_difference(report.result, kit)
             figures.update(devkit_s=kit_s, ratio=kit_s / ours_s, max_abs_ap_difference=diff)
             print(f"  vod-tudelft   {kit_s:8.3f} s   (numba, compile excluded)")
             print(f"  ratio devkit / m3det = {kit_s / ours_s:.2f}x;  largest AP difference {diff:.4f} points")

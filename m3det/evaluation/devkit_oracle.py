@@ -1,26 +1,31 @@
-"""Running the official VoD devkit (PyPI ``vod-tudelft``) as an oracle, for the tests and ``m3det bench eval``.
+"""Running the official VoD devkit (PyPI ``vod-tudelft``) as an oracle: for the tests, ``m3det bench eval`` and
+``m3det score --devkit`` (a user's own files scored by both evaluators, side by side).
 
 The PyPI release 1.0.3 still adds 0.01 to the image boxes and to ``rotation_y`` of the *detections* (the first
 argument of its ``calculate_iou_partly``) before computing overlaps; GitHub HEAD removed that (ae5a21e). The
 oracle is given a copy of the detection folder with those fields lowered by the same 0.01, which makes its
-overlaps HEAD's again. Nothing here is used by the evaluation itself.
+overlaps HEAD's again. Nothing here is used by m3det's own evaluation.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import tempfile
 from pathlib import Path
 
 from m3det.errors import M3DetError
 from m3det.evaluation.kitti_format import read_label_folder, write_label_file
 
-__all__ = ["DEVKIT_DEBUG_OFFSET", "devkit_available", "write_devkit_detections", "run_devkit"]
+__all__ = ["DEVKIT_DEBUG_OFFSET", "DEVKIT_VERSION", "devkit_available", "check_devkit", "write_devkit_detections",
+           "run_devkit", "score_with_devkit", "max_abs_difference", "format_comparison"]
 
 DEVKIT_DEBUG_OFFSET = 0.01
 """What vod-tudelft 1.0.3 adds to detection boxes and rotations before its IoUs."""
 DEVKIT_CLASSES = [0, 1, 2]
 """Car, Pedestrian, Cyclist in the devkit's class numbering."""
+CLASS_NAMES = ("Car", "Pedestrian", "Cyclist")
+METRICS = ("3d", "bev", "aos")
 
 
 def devkit_available() -> bool:
@@ -55,8 +60,69 @@ def run_devkit(gt_dir: str | Path, devkit_det_dir: str | Path) -> dict:
         from vod.evaluation import Evaluation
     except ImportError as exc:
         raise M3DetError(f"the official VoD devkit is not importable ({exc}); "
-                         "install it with: pip install -r requirements/test.txt") from None
+                         "install it with: pip install vod-tudelft==1.0.3 numba") from None
     with contextlib.redirect_stdout(io.StringIO()):
         res = Evaluation(test_annotation_file=str(gt_dir)).evaluate(result_path=str(devkit_det_dir),
                                                                      current_class=DEVKIT_CLASSES)
     return {region: {k: float(v) for k, v in table.items()} for region, table in res.items()}
+
+
+DEVKIT_VERSION = "1.0.3"
+"""The vod-tudelft release whose debug offsets :func:`write_devkit_detections` undoes."""
+
+
+def check_devkit() -> None:
+    """Raise a one-line M3DetError unless the devkit imports and is the release the offset correction is for."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    if not devkit_available():
+        raise M3DetError(f"the official VoD devkit is not installed; install it with: pip install "
+                         f"vod-tudelft=={DEVKIT_VERSION} numba")
+    try:
+        found = version("vod-tudelft")
+    except PackageNotFoundError:
+        found = "unknown"
+    if found != DEVKIT_VERSION:
+        raise M3DetError(f"vod-tudelft {found} is installed; --devkit undoes the debug offsets of release "
+                         f"{DEVKIT_VERSION} only (pip install vod-tudelft=={DEVKIT_VERSION})")
+
+
+def score_with_devkit(gt_dir: str | Path, det_dir: str | Path) -> dict:
+    """The devkit's figures for a detection folder (16-field KITTI files), through a corrected copy of it in a
+    temporary folder: ``{"entire_area": {...}, "roi": {...}}``, keys ``<Class>_<3d|bev|aos>_all``.
+
+    Raises:
+        M3DetError: the devkit is missing or another release (:func:`check_devkit`), or it fails on the files.
+    """
+    check_devkit()
+    with tempfile.TemporaryDirectory(prefix="m3det-devkit-") as tmp:
+        copy = write_devkit_detections(det_dir, Path(tmp) / "det")
+        try:
+            return run_devkit(gt_dir, copy)
+        except Exception as exc:  # the devkit's own failure on a user's files: one line, not its traceback
+            raise M3DetError(f"the official VoD devkit failed on {det_dir} against {gt_dir}: "
+                             f"{type(exc).__name__}: {exc}") from None
+
+
+def max_abs_difference(ours: dict, kit: dict) -> float:
+    """The largest ``|m3det - devkit|`` AP over every figure the devkit gives (both regions)."""
+    return max(abs(ours[region][key] - value) for region in kit for key, value in kit[region].items())
+
+
+def format_comparison(ours: dict, kit: dict) -> str:
+    """Both evaluators' AP per region, class and metric, side by side, with their differences. The devkit reports
+    no mAP: its mAP rows hold the mean of its three classes, marked ``*``, with no difference of their own."""
+    lines = ["Official VoD devkit (vod-tudelft; its PyPI release's +0.01 debug offsets undone) on the same files",
+             f"  {'region':<12} {'figure':<20} {'m3det':>8} {'devkit':>8} {'|diff|':>8}"]
+    for region in ("entire_area", "roi"):
+        for c in CLASS_NAMES:
+            for m in METRICS:
+                key = f"{c}_{m}_all"
+                a, b = ours[region][key], kit[region][key]
+                lines.append(f"  {region:<12} {key:<20} {a:8.2f} {b:8.2f} {abs(a - b):8.4f}")
+        for m in ("3d", "bev"):
+            mean = sum(kit[region][f"{c}_{m}_all"] for c in CLASS_NAMES) / len(CLASS_NAMES)
+            lines.append(f"  {region:<12} {'mAP_' + m:<20} {ours[region]['mAP_' + m]:8.2f} {mean:7.2f}* {'-':>8}")
+    lines.append("  * the devkit reports no mAP: the mean of its three classes")
+    lines.append(f"  largest |difference|: {max_abs_difference(ours, kit):.2e} AP points")
+    return "\n".join(lines)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -11,7 +10,8 @@ import pytest
 import torch
 
 from m3det.config import load as load_config
-from m3det.engine.ablate import ABLATIONS_FILE, beats, format_table, load_tables, mean_std, run_ablation
+from m3det.engine.ablate import (ABLATIONS_FILE, beats, format_table, gain_needed, load_tables, mean_std,
+                                 run_ablation)
 from m3det.engine.stage2_data import history_cycle, shuffle_generator, shuffle_history
 from m3det.errors import ConfigError
 from m3det.structures import TrajectoryBatch, TrajectoryCrops
@@ -105,7 +105,12 @@ def test_mean_std_and_the_two_std_gain_rule():
     assert beats([5.0, 6.0, 7.0], [2.0, 3.0, 4.0]) is True
     assert beats([4.0, 5.0, 6.0], [2.0, 3.0, 4.0]) is False
     assert beats([9.0], [1.0]) is None  # one seed: undecidable
-    assert math.isclose(2.0 * math.sqrt(2.0), 2.8284271247461903)
+    # at the boundary: stds 1 and 1 ask for 2 * sqrt(2) = 2.8284 (sqrt(2) = 1.41421 by hand)
+    other = [2.0, 3.0, 4.0]
+    gain, needed = gain_needed([4.83, 5.83, 6.83], other)
+    assert gain == pytest.approx(2.83) and needed == pytest.approx(2.8284, abs=1e-4)
+    assert beats([4.83, 5.83, 6.83], other) is True
+    assert beats([4.82, 5.82, 6.82], other) is False
 
 
 def test_the_tables_follow_the_paper():

@@ -10,7 +10,6 @@ import pytest
 from m3det.cli import main
 from m3det.data.sequences import Clip
 from m3det.data.sidecar import write_sidecar
-from m3det.evaluation.devkit_oracle import devkit_available
 from m3det.geometry.boxes import image_boxes_from_camera
 
 from evalsets import VOD_IMAGE_SIZE, as_detections, concat, objects, write_folder
@@ -81,6 +80,11 @@ def test_tj4d_json_layout(folders, tmp_path):
     res = json.loads(out.read_text())
     assert set(res) == {"3d", "bev"}
     assert set(res["3d"]) == {"Car", "Pedestrian", "Cyclist", "Truck", "mAP"}
+    # Both pedestrians are within TJ4D's 70 m: 41 TPs of 82 GT, recall steps of 1/82; the score at position i
+    # is a threshold for target k/40 once i >= 82 k / 40 - 1.5, so k = 0..20: 21 points of precision 1 (R40)
+    for metric in ("3d", "bev"):
+        assert res[metric]["Pedestrian"] == pytest.approx(21 / 40 * 100)
+        assert res[metric]["Car"] == 0.0 and res[metric]["mAP"] == pytest.approx(21 / 40 * 100 / 4)
 
 
 def test_errors_are_one_line(folders, tmp_path, capsys):
@@ -106,12 +110,51 @@ def test_lighting_needs_a_source_for_vod(folders, capsys):
 
 
 @pytest.mark.filterwarnings("ignore:The keyword argument 'nopython=False':DeprecationWarning")
-def test_bench_eval_runs_both_evaluators(tmp_path, capsys):
-    if not devkit_available():
-        pytest.skip("vod-tudelft / numba not installed")
+def test_bench_eval_runs_both_evaluators(devkit, tmp_path, capsys):
     out = tmp_path / "b.json"
     assert main(["bench", "eval", "--frames", "30", "--repeat", "1", "--json", str(out)]) == 0
     figures = json.loads(out.read_text())
     assert figures["ours_s"] > 0 and figures["devkit_s"] > 0
     assert figures["max_abs_ap_difference"] < 0.01
     assert "ratio devkit / m3det" in capsys.readouterr().out
+
+
+@pytest.mark.filterwarnings("ignore:The keyword argument 'nopython=False':DeprecationWarning")
+def test_score_devkit_prints_both_evaluators_on_the_same_files(devkit, folders, tmp_path, capsys):
+    """The fixture's known answer (41 of 82 pedestrians: 6/11 in the entire area, all 41 in the corridor) from
+    both evaluators; the devkit's figures are its own (its +0.01 offsets undone on a copy, the files untouched)."""
+    gt, det, ids = folders
+    before = (det / f"{ids[0]}.txt").read_text()
+    out = tmp_path / "r.json"
+    assert main(["score", "--gt", str(gt), "--det", str(det), "--devkit", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "Official VoD devkit" in printed and "largest |difference|" in printed
+    res = json.loads(out.read_text())
+    assert res["devkit"]["entire_area"]["Pedestrian_3d_all"] == pytest.approx(6 / 11 * 100, abs=0.01)
+    assert res["devkit"]["roi"]["Pedestrian_3d_all"] == pytest.approx(100.0, abs=0.01)
+    assert res["devkit"]["entire_area"]["Car_3d_all"] == 0.0
+    assert 0.0 <= res["devkit_max_abs_difference"] < 0.01
+    assert (det / f"{ids[0]}.txt").read_text() == before
+    roi_row = next(ln for ln in printed.splitlines() if ln.split()[:2] == ["roi", "mAP_3d"])
+    assert roi_row.split()[2:] == ["33.33", "33.33*", "-"]  # (100 + 0 + 0) / 3 for both; the devkit's is a mean
+
+
+def test_score_devkit_is_vod_only(folders, capsys):
+    gt, det, _ = folders
+    assert main(["score", "--gt", str(gt), "--det", str(det), "--protocol", "tj4d", "--devkit"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--devkit" in err and "VoD protocol only" in err
+
+
+def test_score_devkit_refuses_another_release_before_scoring(folders, tmp_path, monkeypatch, capsys):
+    """The +0.01 correction is vod-tudelft 1.0.3's: another release is refused in one line, nothing written."""
+    import importlib.metadata
+
+    gt, det, _ = folders
+    monkeypatch.setattr("m3det.evaluation.devkit_oracle.devkit_available", lambda: True)
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "1.1.0")
+    out = tmp_path / "r.json"
+    assert main(["score", "--gt", str(gt), "--det", str(det), "--devkit", "--json", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert captured.err.strip().count("\n") == 0 and "vod-tudelft 1.1.0" in captured.err and "1.0.3" in captured.err
+    assert "VoD protocol" not in captured.out and not out.exists()  # refused before m3det's own scoring

@@ -9,7 +9,6 @@ class x region x metric must agree within 0.01 AP.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,7 @@ import pytest
 
 from m3det.data.calib import read_calib
 from m3det.evaluation.bench import make_synthetic_set
-from m3det.evaluation.devkit_oracle import devkit_available, run_devkit, write_devkit_detections
+from m3det.evaluation.devkit_oracle import run_devkit, write_devkit_detections
 from m3det.evaluation.scoring import score_folders
 from m3det.config import EvaluationConfig
 from m3det.geometry.boxes import image_boxes_from_camera
@@ -32,15 +31,6 @@ PERFECT_OFFSET_M = 1e-3
 identical rotated boxes (m3det returns 1), so bit-identical boxes would test that bug, not the protocol."""
 COPIES = 6
 SEED = 20240607
-
-
-@pytest.fixture(scope="module")
-def devkit():
-    if not devkit_available():
-        msg = "the official VoD devkit (vod-tudelft + numba) is not installed"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(msg)
-        pytest.skip(msg)
 
 
 def _boundary_objects(P2, rng):
@@ -104,9 +94,15 @@ def _detection_sets(gt: dict, P2, rng) -> dict[str, dict]:
     return sets
 
 
+KIT_KEYS = {f"{c}_{m}_all" for c in ("Car", "Pedestrian", "Cyclist") for m in ("3d", "bev", "aos")}
+
+
 def _compare(ours: dict, kit: dict) -> list[str]:
+    """Every devkit figure against ours; the devkit must give every class x metric of both regions."""
+    assert set(kit) == {"entire_area", "roi"}
     bad = []
     for region in ("entire_area", "roi"):
+        assert KIT_KEYS <= set(kit[region]), (region, sorted(kit[region]))
         for key, v in kit[region].items():
             if abs(ours[region][key] - v) > TOLERANCE:
                 bad.append(f"{region}.{key}: m3det {ours[region][key]:.4f} devkit {v:.4f}")
@@ -157,6 +153,7 @@ def test_synthetic_set_agrees_with_the_devkit(devkit, tmp_path):
     ours = score_folders(gt_dir, det_dir, "vod", EvaluationConfig(protocol="vod")).result
     kit = run_devkit(gt_dir, write_devkit_detections(det_dir, tmp_path / "syn_devkit"))
     assert not _compare(ours, kit)
+    assert any(v > 0 for r in kit for v in kit[r].values())
 
 
 def test_devkit_offsets_matter(devkit, tmp_path):

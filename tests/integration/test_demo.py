@@ -73,8 +73,37 @@ def test_report_scores_match_the_score_command(demo_runs, capsys, tmp_path):
     scored = json.loads(js.read_text())
     rep = json.loads((out / "report.json").read_text())
     result = scored.get("result", scored)
-    assert rep["stage2"]["entire_area"]["mAP_3d"] == pytest.approx(result["entire_area"]["mAP_3d"])
-    assert rep["stage2"]["roi"]["mAP_3d"] == pytest.approx(result["roi"]["mAP_3d"])
+    for region in ("entire_area", "roi"):  # every class x metric of both regions, not just the mAP
+        assert rep["stage2"][region] == pytest.approx(result[region])
+
+
+def test_the_reports_scoring_matches_the_score_command_on_known_files(demo_runs, tmp_path):
+    """What report.json's stage rows come from (``demo.score_run``) against `m3det score`, on files with something
+    to find (the demo's untrained 2-step models score 0 everywhere): the run's own labels as detections, every
+    third object dropped and a falling score attached."""
+    from m3det import config
+    from m3det.data.registry import open_dataset
+    from m3det.engine.demo import score_run
+
+    out = demo_runs[0]
+    gt_dir = out / "data" / "radar" / "training" / "label_2"
+    run = tmp_path / "run"
+    (run / "val_detections").mkdir(parents=True)
+    for p in (out / "stage2" / "val_detections").glob("*.txt"):
+        lines = [ln.split() for ln in (gt_dir / p.name).read_text().splitlines()]
+        kept = [[*f[:15], f"{0.9 - 0.01 * i:.2f}"] for i, f in enumerate(lines)
+                if f[0] in ("Car", "Pedestrian", "Cyclist") and i % 3 != 2]
+        (run / "val_detections" / p.name).write_text("".join(" ".join(f) + "\n" for f in kept))
+    cfg = config.load(out / "stage2" / "config.yaml")
+    ours = score_run(run, open_dataset(out / "data", cfg), cfg)
+    js = tmp_path / "score.json"
+    assert main(["score", "--gt", str(gt_dir), "--det", str(run / "val_detections"), "--protocol", "vod",
+                 "--json", str(js)]) == 0
+    scored = json.loads(js.read_text())
+    for region in ("entire_area", "roi"):
+        assert ours.result[region] == pytest.approx(scored[region])
+    assert 0 < scored["entire_area"]["mAP_3d"] < 100
+    assert ours.headline["mAP_3d"] == pytest.approx(scored["entire_area"]["mAP_3d"])
 
 
 def test_pictures_and_markdown(demo_runs):

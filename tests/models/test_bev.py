@@ -12,10 +12,23 @@ from m3det.models.bev import ConvFuser, SecondFPN, check_bev_config
 
 
 def test_conv_fuser_concatenates_then_convolves():
+    torch.manual_seed(0)
     f = ConvFuser([3, 5], 7)
-    out = f([torch.randn(2, 3, 16, 12), torch.randn(2, 5, 16, 12)])
-    assert out.shape == (2, 7, 16, 12) and (out >= 0).all()
+    bn = f.block[1]
+    bn.running_mean.uniform_(-0.5, 0.5)
+    bn.running_var.uniform_(0.5, 2.0)
+    f.eval()
+    a, b = torch.randn(2, 3, 16, 12), torch.randn(2, 5, 16, 12)
+    out = f([a, b])
+    assert out.shape == (2, 7, 16, 12)
     assert f.block[0].in_channels == 8 and f.block[0].bias is None
+    # By hand: a 3 x 3 convolution of [a; b] (this order), eval-mode BN, ReLU.
+    conv = torch.nn.functional.conv2d(torch.cat([a, b], 1), f.block[0].weight, padding=1)
+    norm = ((conv - bn.running_mean[:, None, None]) / torch.sqrt(bn.running_var[:, None, None] + bn.eps)
+            * bn.weight[:, None, None] + bn.bias[:, None, None])
+    torch.testing.assert_close(out, torch.relu(norm))
+    assert (out > 0).float().mean() > 0.2  # not a map of zeros
+    assert not torch.allclose(f([b[:, :3], torch.cat([a, b[:, 3:]], 1)]), out)  # the order of the maps counts
 
 
 @pytest.mark.parametrize("preset, c_out", [("vod", 384), ("synthetic", 96)])

@@ -193,8 +193,11 @@ def test_clip_change_mid_stream_resets(clip_frames):
 def test_step_back_in_time_resets(clip_frames):
     m = model()
     stream(m, clip_frames[4:7])
+    old_ids = set(m.clip_tracker.tracker.track_ids.tolist())
+    assert old_ids  # the stream has tracks to lose
     assert_valid(m.step(clip_frames[0]))
     assert m.bank.times == (clip_frames[0].time,)
+    assert not (set(m.clip_tracker.tracker.track_ids.tolist()) & old_ids)  # the tracker restarted too
 
 
 def test_all_failures_in_one_stream(clip_frames):

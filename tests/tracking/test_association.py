@@ -140,12 +140,12 @@ def test_c2_reference_but_not_candidate_and_c4_strict_threshold():
 
 def test_reference_forced_into_candidates_when_configured():
     cfg = TrackingConfig(giou_thr_high=0.2, candidates_include_reference=True, max_candidates=2)
-    dets = np.array([b(x=0.8), b(x=0.1), b(x=-0.1)])
+    dets = np.array([b(x=0.8), b(x=0.1), b(x=-0.15)])
     scores = np.array([0.95, 0.3, 0.2])
-    # Hungarian takes the best GIoU (x=±0.1: same GIoU, the lower index wins in scipy); force it into a full set
+    # Hungarian takes the best GIoU (x=0.1, not the higher-scored x=0.8); force it into a full set
     a = associate(dets, scores, np.zeros(3, int), np.array([b()]), np.array([0]), cfg)
     ref = int(a.match[0])
-    assert ref in (1, 2)
+    assert ref == 1
     assert ref in a.candidates[0].tolist() and a.candidate_mask[0].sum() == 2
     cfg_literal = TrackingConfig(giou_thr_high=0.2, max_candidates=1)
     a = associate(dets, scores, np.zeros(3, int), np.array([b()]), np.array([0]), cfg_literal)

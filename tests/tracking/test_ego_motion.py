@@ -130,5 +130,5 @@ def test_world_frame_modes():
         WorldFrame("radar_ego_motion", cfg).pose(_Frame(None, features=("x", "y", "z", "rcs")))
     # no points at all: velocity unknown, held at zero; the first frame is the world origin
     assert np.array_equal(WorldFrame("radar_ego_motion", cfg).pose(_Frame(None)), np.eye(4))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"unknown world frame 'odometry'"):
         WorldFrame("odometry", cfg)

@@ -42,6 +42,7 @@ tracking:
 training:
   lr: 0.0002
   stage2_epochs: 18
+  val_split: test                    # TJ4DRadSet ships ImageSets/{train,test,trainval,all}.txt and no val.txt
 evaluation:
   protocol: tj4d
   distance_bins: [0.0, 25.0, 50.0, 70.0]

@@ -40,7 +40,6 @@ tj4d:
   worlds: [0]                        # one world: its Table III layout is a figure for scale, not a target
   overrides:                         # the synthetic preset's small model on TJ4D's range, classes and anchors
     - training.num_threads=1
-    - training.val_split=test          # the synthetic TJ4D layout holds its clips out as `test`, like TJ4DRadSet
     - data.image_size=[320, 200]
     - model.radar.pillar_size=[0.32, 0.32]
     - model.radar.max_points_per_pillar=8
