@@ -1,5 +1,5 @@
-"""``m3det track --data DIR --det DIR [--gt DIR] [--json FILE] [--continuation DIR [--rescore]]``: run the tracker
-over KITTI detection files."""
+"""``m3det track --data DIR --det DIR [--gt DIR [--amota]] [--json FILE] [--continuation DIR [--rescore]]``: run the
+tracker over KITTI detection files."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from m3det.data.registry import detect_dataset, open_dataset
 from m3det.errors import ConfigError, DataError
 
 HELP = ("track KITTI detection files clip by clip (Immortal-style 3D Kalman tracker); with --gt, score the "
-        "tracks (MOTA, IDF1, id switches per class)")
+        "tracks (MOTA, IDF1, id switches per class; --amota adds AMOTA)")
 
 METRIC_KEYS = ("MOTA", "IDF1", "id_switches")
 
@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --gt: BEV centre distance (m) up to which a track box matches a label (default 1)")
     parser.add_argument("--min-track-score", type=float, default=0.0, metavar="S",
                         help="with --gt: score only tracks whose mean matched-detection score is at least S")
+    parser.add_argument("--amota", action="store_true",
+                        help="with --gt: also AMOTA per class (nuScenes style: 40 recall targets over the track "
+                             "scores, MOTAR averaged; slower)")
     parser.add_argument("--region", choices=["annotated", "all"], default="annotated",
                         help="with --gt: score inside the protocol's annotated area only (default), or everywhere")
     parser.add_argument("--unscored-ok", action="store_true",
@@ -67,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"data.dataset: {cfg.data.dataset!r} in the config, but {args.data} is read as {kind}")
     if args.max_distance <= 0:
         raise ConfigError("--max-distance must be positive")
+    if args.amota and not args.gt:
+        raise ConfigError("--amota scores the tracks against --gt DIR: pass --gt DIR")
     if args.continuation and Path(args.continuation).resolve() == Path(args.det).resolve():
         raise ConfigError(f"--continuation {args.continuation}: the folder of --det; it would overwrite the input")
     ds = open_dataset(args.data, cfg, dataset=kind, load_images=False)
@@ -82,11 +87,13 @@ def run(args: argparse.Namespace) -> int:
     if args.gt:
         gt = read_gt_tracks(args.gt, ds, [f.frame_id for f in frames], cfg)
         calibs = {f.frame_id: ds.read_calib(f.frame_id) for f in frames} if args.region == "annotated" else None
-        metrics = evaluate_tracks(frames, gt, cfg, args.max_distance, args.min_track_score, calibs)
+        metrics = evaluate_tracks(frames, gt, cfg, args.max_distance, args.min_track_score, calibs, args.amota)
         result["metrics"] = metrics
-        print(f"{'class':<12} {'MOTA':>7} {'IDF1':>7} {'IDsw':>5} {'GT':>6}")
+        amota_head = f" {'AMOTA':>7}" if args.amota else ""
+        print(f"{'class':<12} {'MOTA':>7} {'IDF1':>7} {'IDsw':>5} {'GT':>6}{amota_head}")
         for name, m in metrics.items():
-            print(f"{name:<12} {_fmt(m['MOTA'])} {_fmt(m['IDF1'])} {m['id_switches']:5d} {m['num_objects']:6d}")
+            amota = f" {_fmt(m['AMOTA'])}" if args.amota else ""
+            print(f"{name:<12} {_fmt(m['MOTA'])} {_fmt(m['IDF1'])} {m['id_switches']:5d} {m['num_objects']:6d}{amota}")
     if args.continuation:
         from m3det.tracking.offline import write_continued_detections
 

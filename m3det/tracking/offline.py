@@ -139,8 +139,11 @@ def tracks_to_json(frames: list[FrameTracks], classes: list[str]) -> list[dict]:
 
 
 def evaluate_tracks(frames: list[FrameTracks], gt: Mapping[str, Boxes3D], cfg, max_distance: float,
-                    min_track_score: float = 0.0, calibs: Mapping | None = None) -> dict[str, dict]:
-    """Per-class MOTA / IDF1 / id switches of the tracker's output against ground truth with track ids.
+                    min_track_score: float = 0.0, calibs: Mapping | None = None,
+                    with_amota: bool = False) -> dict[str, dict]:
+    """Per-class MOTA / IDF1 / id switches of the tracker's output against ground truth with track ids; with
+    ``with_amota`` also nuScenes-style ``AMOTA`` (:func:`m3det.evaluation.tracking.amota`, the same pairing; each
+    box scored with its track's score, so a track's score is the mean of its per-frame track scores).
 
     Hypotheses are the output tracks (matched and coasted) whose ``track_score`` is at least
     ``min_track_score``, matched to ground truth by BEV centre distance <= ``max_distance`` metres in each frame's
@@ -161,7 +164,7 @@ def evaluate_tracks(frames: list[FrameTracks], gt: Mapping[str, Boxes3D], cfg, m
             g = gt[ft.frame_id].with_names_in([name])
             keep = (o.labels == ci) & (o.track_scores >= min_track_score)
             hyp = Boxes3D(o.boxes_ego[keep], np.full(int(keep.sum()), name, dtype=object),
-                          track_ids=o.track_ids[keep])
+                          scores=o.track_scores[keep], track_ids=o.track_ids[keep])
             if calibs is not None:
                 calib = calibs[ft.frame_id]
                 g = g.select(detection_mask(g, calib, cfg.data, cfg.evaluation))
@@ -169,6 +172,8 @@ def evaluate_tracks(frames: list[FrameTracks], gt: Mapping[str, Boxes3D], cfg, m
             seq_gt.append((ft.clip, _bev_only(g)))
             seq_hyp.append((ft.clip, _bev_only(hyp)))
         m = mot.clear_metrics(seq_gt, seq_hyp, max_distance)
+        if with_amota:
+            m["AMOTA"] = mot.amota(seq_gt, seq_hyp, max_distance)["AMOTA"]
         per_class[name] = {k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in m.items()}
     return per_class
 

@@ -44,6 +44,9 @@ def test_track_errors_are_one_line(tmp_path, capsys, tj4d_root):
     rc = main(["track", "--data", str(tj4d_root), "--det", str(tj4d_root / "training" / "label_2"), "--unscored-ok",
                "--config", "tj4d", "--world-frame", "pose"])
     assert rc == 2 and "no pose" in capsys.readouterr().err
+    rc = main(["track", "--data", str(tj4d_root), "--det", str(tmp_path), "--config", "tj4d", "--amota"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--amota" in err and "--gt" in err and len(err.strip().splitlines()) == 1
 
 
 # ------------------------------------------------------------------------------ scoring against track ids
@@ -112,6 +115,12 @@ def test_track_scores_against_track_ids(tj4d_root, tmp_path):
     floor = _score(root, tmp_path, "--set", "tracking.birth_score_threshold=0", "--min-track-score", "0.5")
     car = floor["metrics"]["Car"]
     assert car["MOTA"] == 1.0 and car["IDF1"] == 1.0 and car["false_positives"] == 0
+    # AMOTA thresholds on the track scores (true tracks 0.9, the false positive's 0.1): every recall target is
+    # reached by the threshold 0.9, which removes the false track, so each MOTAR is 1 and AMOTA = 1 where MOTA
+    # is 1 - 3/20; it leaves MOTA itself as it was
+    amota = _score(root, tmp_path, "--set", "tracking.birth_score_threshold=0", "--amota")["metrics"]
+    assert amota["Car"]["AMOTA"] == pytest.approx(1.0) and amota["Car"]["MOTA"] == pytest.approx(1 - 3 / 20)
+    assert amota["Pedestrian"]["AMOTA"] is None and "AMOTA" not in res["metrics"]["Car"]
     # other ground-truth ids change nothing in the tracks (they never reach the tracker)
     root2 = tmp_path / "tiny2"
     _tiny_dataset(root2, tj4d_root, gt_ids=[1, 99])
