@@ -31,8 +31,36 @@ TINY_DEMO = {
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
+KNOWN_CLASSES = {"stage1": ("Car", "Pedestrian"), "stage2": ("Car", "Pedestrian", "Cyclist")}
+"""Run a's detection files before scoring: the labelled objects of these classes as detections."""
+
+
+def _score_known_files(real_score_run):
+    """``demo.score_run`` that first keeps the run's own files in ``val_detections_model`` and writes known ones
+    in their place: the untrained 2-step models score 0 everywhere, which would make every comparison of the
+    report with `m3det score` pass whatever the report took."""
+    import shutil
+
+    def score_run(run_dir, ds, cfg):
+        det = run_dir / "val_detections"
+        shutil.copytree(det, run_dir / "val_detections_model")
+        classes = KNOWN_CLASSES[run_dir.name]
+        for p in det.glob("*.txt"):
+            labels = (ds.root / "radar" / "training" / "label_2" / p.name).read_text().splitlines()
+            kept = [[*f[:15], f"{0.9 - 0.01 * i:.2f}"] for i, f in enumerate(ln.split() for ln in labels)
+                    if f[0] in classes]
+            p.write_text("".join(" ".join(f) + "\n" for f in kept))
+        return real_score_run(run_dir, ds, cfg)
+
+    return score_run
+
+
 @pytest.fixture(scope="module")
 def demo_runs(tmp_path_factory):
+    """Two demos with the same seed: ``a`` scores known files in place of its models' (``_score_known_files``),
+    ``b`` its models' own."""
+    from m3det.engine import demo
+
     root = tmp_path_factory.mktemp("demo")
     cfg = root / "demo.yaml"
     cfg.write_text(yaml.safe_dump(TINY_DEMO))
@@ -41,7 +69,11 @@ def demo_runs(tmp_path_factory):
         outs = []
         for name in ("a", "b"):
             out = root / name
-            assert main(["demo", "--out", str(out), "--seed", "3", "--demo-config", str(cfg), "--no-progress"]) == 0
+            with pytest.MonkeyPatch.context() as mp:
+                if name == "a":
+                    mp.setattr(demo, "score_run", _score_known_files(demo.score_run))
+                assert main(["demo", "--out", str(out), "--seed", "3", "--demo-config", str(cfg),
+                             "--no-progress"]) == 0
             outs.append(out)
     finally:
         torch.set_num_threads(threads)
@@ -64,46 +96,22 @@ def test_report_json_holds_the_required_figures(demo_runs):
     assert rep["seed"] == 3 and rep["data"]["clips"] == 2 and rep["data"]["frames"] == 24
 
 
-def test_report_scores_match_the_score_command(demo_runs, capsys, tmp_path):
-    """The stage-2 numbers in report.json are what `m3det score` gives on the run's detection files."""
+def test_report_scores_match_the_score_command(demo_runs, tmp_path):
+    """Each stage's numbers in report.json are what `m3det score` gives on that stage's detection files (run a's
+    known files: two different results, one of them above 0, so a swapped or constant row would show)."""
     out = demo_runs[0]
-    js = tmp_path / "score.json"
-    assert main(["score", "--gt", str(out / "data" / "radar" / "training" / "label_2"),
-                 "--det", str(out / "stage2" / "val_detections"), "--protocol", "vod", "--json", str(js)]) == 0
-    scored = json.loads(js.read_text())
     rep = json.loads((out / "report.json").read_text())
-    result = scored.get("result", scored)
-    for region in ("entire_area", "roi"):  # every class x metric of both regions, not just the mAP
-        assert rep["stage2"][region] == pytest.approx(result[region])
-
-
-def test_the_reports_scoring_matches_the_score_command_on_known_files(demo_runs, tmp_path):
-    """What report.json's stage rows come from (``demo.score_run``) against `m3det score`, on files with something
-    to find (the demo's untrained 2-step models score 0 everywhere): the run's own labels as detections, every
-    third object dropped and a falling score attached."""
-    from m3det import config
-    from m3det.data.registry import open_dataset
-    from m3det.engine.demo import score_run
-
-    out = demo_runs[0]
-    gt_dir = out / "data" / "radar" / "training" / "label_2"
-    run = tmp_path / "run"
-    (run / "val_detections").mkdir(parents=True)
-    for p in (out / "stage2" / "val_detections").glob("*.txt"):
-        lines = [ln.split() for ln in (gt_dir / p.name).read_text().splitlines()]
-        kept = [[*f[:15], f"{0.9 - 0.01 * i:.2f}"] for i, f in enumerate(lines)
-                if f[0] in ("Car", "Pedestrian", "Cyclist") and i % 3 != 2]
-        (run / "val_detections" / p.name).write_text("".join(" ".join(f) + "\n" for f in kept))
-    cfg = config.load(out / "stage2" / "config.yaml")
-    ours = score_run(run, open_dataset(out / "data", cfg), cfg)
-    js = tmp_path / "score.json"
-    assert main(["score", "--gt", str(gt_dir), "--det", str(run / "val_detections"), "--protocol", "vod",
-                 "--json", str(js)]) == 0
-    scored = json.loads(js.read_text())
-    for region in ("entire_area", "roi"):
-        assert ours.result[region] == pytest.approx(scored[region])
-    assert 0 < scored["entire_area"]["mAP_3d"] < 100
-    assert ours.headline["mAP_3d"] == pytest.approx(scored["entire_area"]["mAP_3d"])
+    results = {}
+    for stage in ("stage1", "stage2"):
+        js = tmp_path / f"{stage}.json"
+        assert main(["score", "--gt", str(out / "data" / "radar" / "training" / "label_2"),
+                     "--det", str(out / stage / "val_detections"), "--protocol", "vod", "--json", str(js)]) == 0
+        results[stage] = json.loads(js.read_text())
+        for region in ("entire_area", "roi"):  # every class x metric of both regions, not just the mAP
+            assert rep[stage][region] == pytest.approx(results[stage][region])
+    # stage 2's files hold the cyclists too, stage 1's not: Cyclist AP above 0 for stage 2 only
+    s1, s2 = (results[s]["entire_area"] for s in ("stage1", "stage2"))
+    assert s1["Cyclist_3d_all"] == 0.0 < s2["Cyclist_3d_all"] and s2["mAP_3d"] > s1["mAP_3d"]
 
 
 def test_pictures_and_markdown(demo_runs):
@@ -117,10 +125,17 @@ def test_pictures_and_markdown(demo_runs):
     assert "*Improvement*" in md and "Stage 1 + M3" in md
 
 
-def test_same_seed_same_numbers(demo_runs):
-    a, b = (json.loads((d / "report.json").read_text()) for d in demo_runs)
+def test_same_seed_same_detections(demo_runs):
+    """The same seed trains the same models: both stages' detection files are identical, line for line."""
+    a, b = demo_runs
+    lines = 0
     for stage in ("stage1", "stage2"):
-        assert a[stage] == b[stage]
+        files_a = sorted((a / stage / "val_detections_model").glob("*.txt"))
+        assert [p.name for p in files_a] == sorted(p.name for p in (b / stage / "val_detections").glob("*.txt"))
+        for p in files_a:
+            assert p.read_text() == (b / stage / "val_detections" / p.name).read_text(), (stage, p.name)
+            lines += len(p.read_text().splitlines())
+    assert lines > 0  # the models do write boxes to compare
 
 
 def _streamed(frame_poses, track_rows):
