@@ -31,8 +31,10 @@ TINY_DEMO = {
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-KNOWN_CLASSES = {"stage1": ("Car", "Pedestrian"), "stage2": ("Car", "Pedestrian", "Cyclist")}
-"""Run a's detection files before scoring: the labelled objects of these classes as detections."""
+CLASSES = ("Car", "Pedestrian", "Cyclist")
+"""Run a's detection files before scoring: these labelled objects as detections, for stage 1 without the cyclists
+of every other frame (at the demo's 160 x 100 px only one cyclist is tall enough, 40 px, to count: Car and
+Pedestrian score 0 either way)."""
 
 
 def _score_known_files(real_score_run):
@@ -44,8 +46,8 @@ def _score_known_files(real_score_run):
     def score_run(run_dir, ds, cfg):
         det = run_dir / "val_detections"
         shutil.copytree(det, run_dir / "val_detections_model")
-        classes = KNOWN_CLASSES[run_dir.name]
-        for p in det.glob("*.txt"):
+        for k, p in enumerate(sorted(det.glob("*.txt"))):
+            classes = CLASSES[:2] if run_dir.name == "stage1" and k % 2 else CLASSES
             labels = (ds.root / "radar" / "training" / "label_2" / p.name).read_text().splitlines()
             kept = [[*f[:15], f"{0.9 - 0.01 * i:.2f}"] for i, f in enumerate(ln.split() for ln in labels)
                     if f[0] in classes]
@@ -98,7 +100,7 @@ def test_report_json_holds_the_required_figures(demo_runs):
 
 def test_report_scores_match_the_score_command(demo_runs, tmp_path):
     """Each stage's numbers in report.json are what `m3det score` gives on that stage's detection files (run a's
-    known files: two different results, one of them above 0, so a swapped or constant row would show)."""
+    known files: two different results, both above 0, so a swapped, constant or zero row would show)."""
     out = demo_runs[0]
     rep = json.loads((out / "report.json").read_text())
     results = {}
@@ -109,9 +111,9 @@ def test_report_scores_match_the_score_command(demo_runs, tmp_path):
         results[stage] = json.loads(js.read_text())
         for region in ("entire_area", "roi"):  # every class x metric of both regions, not just the mAP
             assert rep[stage][region] == pytest.approx(results[stage][region])
-    # stage 2's files hold the cyclists too, stage 1's not: Cyclist AP above 0 for stage 2 only
-    s1, s2 = (results[s]["entire_area"] for s in ("stage1", "stage2"))
-    assert s1["Cyclist_3d_all"] == 0.0 < s2["Cyclist_3d_all"] and s2["mAP_3d"] > s1["mAP_3d"]
+    # stage 1's files miss half the frames' cyclists: both rows above 0, stage 1's lower
+    for region in ("entire_area", "roi"):
+        assert 0 < results["stage1"][region]["mAP_3d"] < results["stage2"][region]["mAP_3d"]
 
 
 def test_pictures_and_markdown(demo_runs):

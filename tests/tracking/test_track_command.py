@@ -56,7 +56,7 @@ def _line(name, field2, box_cam, score=None):
     return s if score is None else f"{s} {score:.3f}"
 
 
-def _tiny_dataset(root, tj4d_root, gt_ids, fp_frame=5):
+def _tiny_dataset(root, tj4d_root, gt_ids, fp_frame=5, scores=(0.9, 0.9), fp_score=0.1):
     """TJ4D layout, 10 frames: two cars driving straight (radar frame), the sample's calibration; detections
     are the boxes themselves with score 0.9 (car B missed on frame 3), plus one far false positive (score 0.1)."""
     import shutil
@@ -78,10 +78,10 @@ def _tiny_dataset(root, tj4d_root, gt_ids, fp_frame=5):
                          [20.0 + 0.5 * k, -3.0, -1.0, 4.0, 1.8, 1.5, 0.0]])
         loc, hwl, ry = radar_to_camera_boxes(cars, T)
         gt = [_line("Car", gt_ids[i], (loc[i], hwl[i], ry[i])) for i in range(2)]
-        det = [_line("Car", 0, (loc[i], hwl[i], ry[i]), 0.9) for i in range(2) if not (i == 1 and k == 3)]
+        det = [_line("Car", 0, (loc[i], hwl[i], ry[i]), scores[i]) for i in range(2) if not (i == 1 and k == 3)]
         if k == fp_frame:
             fl, fh, fr = radar_to_camera_boxes(np.array([[35.0, 15.0, -1.0, 4.0, 1.8, 1.5, 1.0]]), T)
-            det.append(_line("Car", 0, (fl[0], fh[0], fr[0]), 0.1))
+            det.append(_line("Car", 0, (fl[0], fh[0], fr[0]), fp_score))
         (root / "training" / "label_2" / f"{fid}.txt").write_text("\n".join(gt) + "\n")
         (root / "training" / "gt" / f"{fid}.txt").write_text("\n".join(gt) + "\n")
         (root / "training" / "det" / f"{fid}.txt").write_text("\n".join(det) + "\n")
@@ -121,6 +121,14 @@ def test_track_scores_against_track_ids(tj4d_root, tmp_path):
     amota = _score(root, tmp_path, "--set", "tracking.birth_score_threshold=0", "--amota")["metrics"]
     assert amota["Car"]["AMOTA"] == pytest.approx(1.0) and amota["Car"]["MOTA"] == pytest.approx(1 - 3 / 20)
     assert amota["Pedestrian"]["AMOTA"] is None and "AMOTA" not in res["metrics"]["Car"]
+    # car B at 0.5 and the false positive at 0.7: the TP track scores are ten 0.9 (car A) and ten 0.5 (car B), so
+    # the 18 recall targets 0.1 + 0.9 i / 39 <= 0.5 (i <= 17) take the threshold 0.9 (car A alone: recall 1/2, no
+    # FP, MOTAR = 1 - (10 - 10) / 10 = 1) and the other 22 take 0.5, which keeps the false track (0.7): MOTAR =
+    # 1 - 3/20. AMOTA = (18 + 22 * 0.85) / 40
+    mixed = tmp_path / "mixed"
+    _tiny_dataset(mixed, tj4d_root, gt_ids=[7, 3], scores=(0.9, 0.5), fp_score=0.7)
+    car = _score(mixed, tmp_path, "--set", "tracking.birth_score_threshold=0", "--amota")["metrics"]["Car"]
+    assert car["MOTA"] == pytest.approx(1 - 3 / 20) and car["AMOTA"] == pytest.approx((18 + 22 * 0.85) / 40)
     # other ground-truth ids change nothing in the tracks (they never reach the tracker)
     root2 = tmp_path / "tiny2"
     _tiny_dataset(root2, tj4d_root, gt_ids=[1, 99])
