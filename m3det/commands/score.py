@@ -22,8 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clips", metavar="FILE",
                         help="clip sidecar (clips.json) giving each clip's lighting, for --breakdown lighting")
     parser.add_argument("--devkit", action="store_true",
-                        help="also score the files with the official VoD devkit (pip install vod-tudelft) and print "
-                             "both evaluators side by side (VoD protocol only)")
+                        help="also score the files with the official VoD devkit (pip install vod-tudelft==1.0.3) "
+                             "and print both evaluators side by side (VoD protocol only)")
     add_config_arguments(parser)
 
 

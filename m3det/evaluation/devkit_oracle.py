@@ -54,13 +54,11 @@ def run_devkit(gt_dir: str | Path, devkit_det_dir: str | Path) -> dict:
     :func:`write_devkit_detections` (its progress prints are swallowed).
 
     Raises:
-        M3DetError: the devkit or numba is not installed.
+        M3DetError: the devkit or numba is not installed, or another release (:func:`check_devkit`).
     """
-    try:
-        from vod.evaluation import Evaluation
-    except ImportError as exc:
-        raise M3DetError(f"the official VoD devkit is not importable ({exc}); "
-                         "install it with: pip install vod-tudelft==1.0.3 numba") from None
+    check_devkit()
+    from vod.evaluation import Evaluation
+
     with contextlib.redirect_stdout(io.StringIO()):
         res = Evaluation(test_annotation_file=str(gt_dir)).evaluate(result_path=str(devkit_det_dir),
                                                                      current_class=DEVKIT_CLASSES)
