@@ -16,16 +16,17 @@ from pathlib import Path
 
 from m3det.errors import M3DetError
 from m3det.evaluation.kitti_format import read_label_folder, write_label_file
+from m3det.evaluation.vod import REGIONS, VOD_CLASSES
 
-__all__ = ["DEVKIT_DEBUG_OFFSET", "DEVKIT_VERSION", "devkit_available", "check_devkit", "write_devkit_detections",
-           "run_devkit", "score_with_devkit", "max_abs_difference", "format_comparison"]
+__all__ = ["DEVKIT_DEBUG_OFFSET", "DEVKIT_VERSION", "DEVKIT_KEYS", "devkit_available", "check_devkit",
+           "write_devkit_detections", "run_devkit", "score_with_devkit", "max_abs_difference", "format_comparison"]
 
 DEVKIT_DEBUG_OFFSET = 0.01
 """What vod-tudelft 1.0.3 adds to detection boxes and rotations before its IoUs."""
 DEVKIT_CLASSES = [0, 1, 2]
 """Car, Pedestrian, Cyclist in the devkit's class numbering."""
-CLASS_NAMES = ("Car", "Pedestrian", "Cyclist")
-METRICS = ("3d", "bev", "aos")
+DEVKIT_KEYS = tuple(f"{c}_{m}_all" for c in VOD_CLASSES for m in ("3d", "bev", "aos"))
+"""The figures the devkit gives per region (it reports no mAP)."""
 
 
 def devkit_available() -> bool:
@@ -81,7 +82,7 @@ def check_devkit() -> None:
     except PackageNotFoundError:
         found = "unknown"
     if found != DEVKIT_VERSION:
-        raise M3DetError(f"vod-tudelft {found} is installed; --devkit undoes the debug offsets of release "
+        raise M3DetError(f"vod-tudelft {found} is installed; m3det undoes the debug offsets of release "
                          f"{DEVKIT_VERSION} only (pip install vod-tudelft=={DEVKIT_VERSION})")
 
 
@@ -92,11 +93,12 @@ def score_with_devkit(gt_dir: str | Path, det_dir: str | Path) -> dict:
     Raises:
         M3DetError: the devkit is missing or another release (:func:`check_devkit`), or it fails on the files.
     """
-    check_devkit()
     with tempfile.TemporaryDirectory(prefix="m3det-devkit-") as tmp:
         copy = write_devkit_detections(det_dir, Path(tmp) / "det")
         try:
             return run_devkit(gt_dir, copy)
+        except M3DetError:
+            raise
         except Exception as exc:  # the devkit's own failure on a user's files: one line, not its traceback
             raise M3DetError(f"the official VoD devkit failed on {det_dir} against {gt_dir}: "
                              f"{type(exc).__name__}: {exc}") from None
@@ -112,14 +114,12 @@ def format_comparison(ours: dict, kit: dict) -> str:
     no mAP: its mAP rows hold the mean of its three classes, marked ``*``, with no difference of their own."""
     lines = ["Official VoD devkit (vod-tudelft; its PyPI release's +0.01 debug offsets undone) on the same files",
              f"  {'region':<12} {'figure':<20} {'m3det':>8} {'devkit':>8} {'|diff|':>8}"]
-    for region in ("entire_area", "roi"):
-        for c in CLASS_NAMES:
-            for m in METRICS:
-                key = f"{c}_{m}_all"
-                a, b = ours[region][key], kit[region][key]
-                lines.append(f"  {region:<12} {key:<20} {a:8.2f} {b:8.2f} {abs(a - b):8.4f}")
+    for region in REGIONS:
+        for key in DEVKIT_KEYS:
+            a, b = ours[region][key], kit[region][key]
+            lines.append(f"  {region:<12} {key:<20} {a:8.2f} {b:8.2f} {abs(a - b):8.4f}")
         for m in ("3d", "bev"):
-            mean = sum(kit[region][f"{c}_{m}_all"] for c in CLASS_NAMES) / len(CLASS_NAMES)
+            mean = sum(kit[region][f"{c}_{m}_all"] for c in VOD_CLASSES) / len(VOD_CLASSES)
             lines.append(f"  {region:<12} {'mAP_' + m:<20} {ours[region]['mAP_' + m]:8.2f} {mean:7.2f}* {'-':>8}")
     lines.append("  * the devkit reports no mAP: the mean of its three classes")
     lines.append(f"  largest |difference|: {max_abs_difference(ours, kit):.2e} AP points")

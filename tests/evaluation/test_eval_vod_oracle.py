@@ -16,7 +16,7 @@ import pytest
 
 from m3det.data.calib import read_calib
 from m3det.evaluation.bench import make_synthetic_set
-from m3det.evaluation.devkit_oracle import run_devkit, write_devkit_detections
+from m3det.evaluation.devkit_oracle import DEVKIT_KEYS, run_devkit, write_devkit_detections
 from m3det.evaluation.scoring import score_folders
 from m3det.config import EvaluationConfig
 from m3det.geometry.boxes import image_boxes_from_camera
@@ -94,15 +94,12 @@ def _detection_sets(gt: dict, P2, rng) -> dict[str, dict]:
     return sets
 
 
-KIT_KEYS = {f"{c}_{m}_all" for c in ("Car", "Pedestrian", "Cyclist") for m in ("3d", "bev", "aos")}
-
-
 def _compare(ours: dict, kit: dict) -> list[str]:
     """Every devkit figure against ours; the devkit must give every class x metric of both regions."""
     assert set(kit) == {"entire_area", "roi"}
     bad = []
     for region in ("entire_area", "roi"):
-        assert KIT_KEYS <= set(kit[region]), (region, sorted(kit[region]))
+        assert set(DEVKIT_KEYS) <= set(kit[region]), (region, sorted(kit[region]))
         for key, v in kit[region].items():
             if abs(ours[region][key] - v) > TOLERANCE:
                 bad.append(f"{region}.{key}: m3det {ours[region][key]:.4f} devkit {v:.4f}")
