@@ -46,11 +46,18 @@ def run(args: argparse.Namespace) -> int:
     print(report.table())
     result = report.result
     if args.devkit:
-        from m3det.evaluation.devkit_oracle import format_comparison, max_abs_difference, score_with_devkit
+        from m3det.evaluation.devkit_oracle import (
+            coinciding_boxes,
+            format_comparison,
+            max_abs_difference,
+            score_with_devkit,
+        )
 
         kit = score_with_devkit(args.gt, args.det)
-        print(format_comparison(result, kit))
-        result = {**result, "devkit": kit, "devkit_max_abs_difference": max_abs_difference(result, kit)}
+        same = coinciding_boxes(args.gt, args.det)
+        print(format_comparison(result, kit, same))
+        result = {**result, "devkit": kit, "devkit_max_abs_difference": max_abs_difference(result, kit),
+                  "devkit_coinciding_boxes": same}
     if args.json:
         atomic_write_json(args.json, result)
         print(f"wrote {args.json}")

@@ -14,12 +14,15 @@ import io
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from m3det.errors import M3DetError
 from m3det.evaluation.kitti_format import read_label_folder, write_label_file
 from m3det.evaluation.vod import REGIONS, VOD_CLASSES
 
 __all__ = ["DEVKIT_DEBUG_OFFSET", "DEVKIT_VERSION", "DEVKIT_KEYS", "devkit_available", "check_devkit",
-           "write_devkit_detections", "run_devkit", "score_with_devkit", "max_abs_difference", "format_comparison"]
+           "write_devkit_detections", "run_devkit", "score_with_devkit", "max_abs_difference", "format_comparison",
+           "COINCIDE_TOLERANCE", "coinciding_boxes"]
 
 DEVKIT_DEBUG_OFFSET = 0.01
 """What vod-tudelft 1.0.3 adds to detection boxes and rotations before its IoUs."""
@@ -104,14 +107,37 @@ def score_with_devkit(gt_dir: str | Path, det_dir: str | Path) -> dict:
                              f"{type(exc).__name__}: {exc}") from None
 
 
+COINCIDE_TOLERANCE = 1e-3
+"""Metres and radians: a detection whose location, size and ``rotation_y`` are each this close to a GT box of its
+frame *coincides* with it. The devkit's float32 rotated-box overlap breaks down on such pairs (their edges are
+collinear to float precision): for 200 random BEV boxes against themselves it gave an IoU below 0.9 for 197 (often
+0 or 1/3), for copies moved by 1e-5 for 21, by 1e-4 for 3, by 1e-3 for none (session 20)."""
+
+
+def coinciding_boxes(gt_dir: str | Path, det_dir: str | Path) -> int:
+    """How many detections coincide with a GT box of their frame (:data:`COINCIDE_TOLERANCE`): the devkit's 3D and
+    BEV figures are unreliable where there are any (scoring labels against themselves, say); m3det's are not."""
+    gts = read_label_folder(gt_dir)
+    count = 0
+    for fid, det in read_label_folder(det_dir, require_score=True).items():
+        gt = gts.get(fid)
+        if gt is None or not len(gt) or not len(det):
+            continue
+        d = np.column_stack([det.loc, det.dims_hwl, det.rotation_y])[:, None, :]
+        g = np.column_stack([gt.loc, gt.dims_hwl, gt.rotation_y])[None, :, :]
+        count += int((np.abs(d - g) <= COINCIDE_TOLERANCE).all(axis=2).any(axis=1).sum())
+    return count
+
+
 def max_abs_difference(ours: dict, kit: dict) -> float:
     """The largest ``|m3det - devkit|`` AP over every figure the devkit gives (both regions)."""
     return max(abs(ours[region][key] - value) for region in kit for key, value in kit[region].items())
 
 
-def format_comparison(ours: dict, kit: dict) -> str:
+def format_comparison(ours: dict, kit: dict, coinciding: int = 0) -> str:
     """Both evaluators' AP per region, class and metric, side by side, with their differences. The devkit reports
-    no mAP: its mAP rows hold the mean of its three classes, marked ``*``, with no difference of their own."""
+    no mAP: its mAP rows hold the mean of its three classes, marked ``*``, with no difference of their own.
+    ``coinciding`` (:func:`coinciding_boxes`) adds a warning line when above 0."""
     lines = ["Official VoD devkit (vod-tudelft; its PyPI release's +0.01 debug offsets undone) on the same files",
              f"  {'region':<12} {'figure':<20} {'m3det':>8} {'devkit':>8} {'|diff|':>8}"]
     for region in REGIONS:
@@ -123,4 +149,8 @@ def format_comparison(ours: dict, kit: dict) -> str:
             lines.append(f"  {region:<12} {'mAP_' + m:<20} {ours[region]['mAP_' + m]:8.2f} {mean:7.2f}* {'-':>8}")
     lines.append("  * the devkit reports no mAP: the mean of its three classes")
     lines.append(f"  largest |difference|: {max_abs_difference(ours, kit):.2e} AP points")
+    if coinciding:
+        lines.append(f"  warning: {coinciding} detection(s) coincide with a ground-truth box (within "
+                     f"{COINCIDE_TOLERANCE:g} m / rad); the devkit's float32 rotated-box overlap is unreliable for "
+                     f"coinciding boxes, so its 3D and BEV figures are not a reference here")
     return "\n".join(lines)

@@ -16,7 +16,13 @@ import pytest
 
 from m3det.data.calib import read_calib
 from m3det.evaluation.bench import make_synthetic_set
-from m3det.evaluation.devkit_oracle import DEVKIT_KEYS, run_devkit, write_devkit_detections
+from m3det.evaluation.devkit_oracle import (
+    COINCIDE_TOLERANCE,
+    DEVKIT_KEYS,
+    coinciding_boxes,
+    run_devkit,
+    write_devkit_detections,
+)
 from m3det.evaluation.scoring import score_folders
 from m3det.config import EvaluationConfig
 from m3det.geometry.boxes import image_boxes_from_camera
@@ -159,3 +165,43 @@ def test_devkit_offsets_matter(devkit, tmp_path):
     ours = score_folders(gt_dir, det_dir, "vod", EvaluationConfig(protocol="vod")).result
     kit = run_devkit(gt_dir, det_dir)
     assert max(abs(ours[r][k] - kit[r][k]) for r in kit for k in kit[r]) > TOLERANCE
+
+
+def test_coinciding_boxes_counts_copies_of_the_gt_only(tmp_path):
+    """Two GT pedestrians; detections: one copy of the first, one of the second moved by twice the tolerance, one
+    copy of the second in another frame (no GT there): one coincides."""
+    P2 = np.array([[1495.468642, 0, 961.272442, 0], [0, 1495.468642, 624.89592, 0], [0, 0, 1, 0]])
+
+    def peds(locs):
+        loc, hwl = np.array(locs), np.tile([[1.73, 0.6, 0.8]], (len(locs), 1))
+        ry = np.full(len(locs), 0.3)
+        return objects(["Pedestrian"] * len(locs), loc, hwl, ry, image_boxes_from_camera(loc, hwl, ry, P2,
+                                                                                          VOD_IMAGE_SIZE))
+
+    gt = write_folder(tmp_path / "gt", {"00000": peds([[0.0, 1.6, 10.0], [3.0, 1.6, 20.0]]), "00001": peds([])})
+    moved = 3.0 + 2 * COINCIDE_TOLERANCE
+    det = write_folder(tmp_path / "det", {"00000": as_detections(peds([[0.0, 1.6, 10.0], [moved, 1.6, 20.0]]),
+                                                                 [0.9, 0.8]),
+                                          "00001": as_detections(peds([[3.0, 1.6, 20.0]]), [0.7])})
+    assert coinciding_boxes(gt, det) == 1
+
+
+def test_the_devkit_overlap_of_identical_rotated_boxes_is_wrong(devkit):
+    """Why the warning exists: the devkit's BEV IoU of a rotated box with itself is far from 1 where m3det's is 1;
+    an axis-aligned box, and a copy moved by the tolerance, come out right in both."""
+    import torch
+    from vod.evaluation.kitti_official_evaluate import bev_box_overlap
+
+    from m3det.geometry.iou import bev_iou
+
+    box = np.array([[10.0, 20.0, 4.0, 1.6, 0.3]])  # the devkit's x, z, l, w, ry
+    assert bev_box_overlap(box, box.copy())[0, 0] < 0.5
+    ours = torch.tensor([[10.0, 20.0, 0.0, 4.0, 1.6, 1.5, 0.3]], dtype=torch.float64)  # x, y, z, l, w, h, yaw
+    assert bev_iou(ours, ours)[0, 0].item() == pytest.approx(1.0, abs=1e-9)
+    flat = box * [1, 1, 1, 1, 0]
+    assert bev_box_overlap(flat, flat.copy())[0, 0] == pytest.approx(1.0, abs=1e-5)
+    # moved 1 mm along x: offsets 1e-3 cos 0.3 along the length, 1e-3 sin 0.3 across, so by hand IoU = I / (2A - I)
+    # with I = (4 - 0.000955)(1.6 - 0.000296): 0.99915
+    moved = box + [[COINCIDE_TOLERANCE, 0, 0, 0, 0]]
+    inter = (4.0 - COINCIDE_TOLERANCE * np.cos(0.3)) * (1.6 - COINCIDE_TOLERANCE * np.sin(0.3))
+    assert bev_box_overlap(box, moved)[0, 0] == pytest.approx(inter / (2 * 6.4 - inter), abs=1e-4)
