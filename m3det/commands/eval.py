@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg, ds, restored, device = setup_model(args)
     split = args.split or cfg.training.val_split
-    frame_ids = ds.frame_ids(split)
+    frame_ids = ds.frame_ids(split, non_empty=True)
     with tempfile.TemporaryDirectory(prefix="m3det-eval-") as tmp:
         out = args.out or tmp
         report = evaluate_split(restored.model, ds, frame_ids, cfg, device, out, restored.stage.predict,

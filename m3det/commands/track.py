@@ -77,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
     ds = open_dataset(args.data, cfg, dataset=kind, load_images=False)
     frame_ids = [f for c in ds.clips() for f in c.frame_ids]
     detections = read_detections(args.det, ds, frame_ids, cfg, unscored_ok=args.unscored_ok)
+    # the ground truth of the frames to track is checked before any tracking
+    gt = read_gt_tracks(args.gt, ds, [f for f in frame_ids if f in detections], cfg) if args.gt else None
     world_frame = args.world_frame or cfg.tracking.world_frame
     frames = run_tracker(ds, detections, cfg, world_frame)
     classes = list(cfg.data.classes)
@@ -84,8 +86,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"tracked {len(frames)} frames in {len({f.clip for f in frames})} clips: {n_tracks} tracks "
           f"(world frame: {world_frame})")
     result: dict = {"world_frame": world_frame, "classes": classes}
-    if args.gt:
-        gt = read_gt_tracks(args.gt, ds, [f.frame_id for f in frames], cfg)
+    if gt is not None:
         calibs = {f.frame_id: ds.read_calib(f.frame_id) for f in frames} if args.region == "annotated" else None
         metrics = evaluate_tracks(frames, gt, cfg, args.max_distance, args.min_track_score, calibs, args.amota)
         result["metrics"] = metrics

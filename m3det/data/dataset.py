@@ -23,7 +23,7 @@ from m3det.data.sidecar import Sidecar, find_sidecar
 from m3det.errors import ConfigError, DataError
 from m3det.structures import Calibration, Frame
 
-__all__ = ["KittiLayoutDataset", "resolve_data_config"]
+__all__ = ["KittiLayoutDataset", "resolve_data_config", "require_root"]
 
 PARTS = ("training", "testing")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -37,6 +37,12 @@ def resolve_data_config(config: DataConfig | Config | None, kind: str, default: 
     if data.dataset != kind:
         raise ConfigError(f"data.dataset: {data.dataset!r}, but this is the {kind} reader")
     return data
+
+
+def require_root(root: Path) -> None:
+    """A DataError unless ``root`` is a folder: it does not exist, or it is a file."""
+    if not root.is_dir():
+        raise DataError(root, "dataset root is not a folder" if root.exists() else "dataset root does not exist")
 
 
 def scan_folders(folders: Sequence[Path], suffixes: Sequence[str]) -> dict[str, Path]:
@@ -81,8 +87,7 @@ class KittiLayoutDataset(ABC):
 
     def _setup(self, root: str | Path, config: DataConfig, load_images: bool) -> None:
         self.root = Path(root)
-        if not self.root.is_dir():
-            raise DataError(self.root, "dataset root is not a folder")
+        require_root(self.root)
         self.config = config
         self.load_images = load_images
         self.sidecar = find_sidecar(self.root)
@@ -131,11 +136,14 @@ class KittiLayoutDataset(ABC):
     def point_features(self) -> tuple[str, ...]:
         return tuple(self.config.point_features)
 
-    def frame_ids(self, split: str | None = None) -> list[str]:
+    def frame_ids(self, split: str | None = None, *, non_empty: bool = False) -> list[str]:
         """All frame ids on disk (sorted), or those listed in ``ImageSets/<split>.txt`` in file order.
 
+        ``non_empty``: the split is to be run over, so a split file that lists no frame is an error.
+
         Raises:
-            DataError: the split file does not exist or cannot be read, or names a frame that is not on disk.
+            DataError: the split file does not exist or cannot be read, names a frame that is not on disk, or
+                (``non_empty``) lists no frame.
         """
         if split is None:
             return list(self._ids)
@@ -155,6 +163,8 @@ class KittiLayoutDataset(ABC):
             if fid not in self._files["velodyne"]:
                 raise DataError(path, f"split {split!r} lists frame {fid}, which is not in the dataset", line=lineno)
             ids.append(fid)
+        if non_empty and not ids:
+            raise DataError(path, f"split {split!r} lists no frames")
         return ids
 
     def __len__(self) -> int:
@@ -201,9 +211,13 @@ class KittiLayoutDataset(ABC):
         """Point count of a frame from its file size (no read)."""
         return points_in_file(self._files["velodyne"][self._require(frame_id)], len(self.point_features))
 
+    def label_file(self, frame_id: str) -> Path | None:
+        """The frame's label file, or None when it has none."""
+        return self._files["label_2"].get(self._require(frame_id))
+
     def raw_labels(self, frame_id: str) -> KittiLabels | None:
         """The frame's parsed label file (camera frame), or None when it has none."""
-        path = self._files["label_2"].get(self._require(frame_id))
+        path = self.label_file(frame_id)
         return None if path is None else read_labels(path)
 
     def read_calib(self, frame_id: str, image_size: tuple[int, int] | None = None) -> Calibration:
@@ -225,7 +239,7 @@ class KittiLayoutDataset(ABC):
             size = read_image_size(image_path)
         calib = self.read_calib(fid, size)
         labels, extras = None, {}
-        label_path = self._files["label_2"].get(fid)
+        label_path = self.label_file(fid)
         if label_path is not None:
             raw = read_labels(label_path)
             labels = to_boxes3d(raw, calib.T_camera_radar, self.label_field2, label_path)

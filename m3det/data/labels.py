@@ -18,7 +18,7 @@ from m3det.errors import DataError
 from m3det.geometry.boxes import camera_to_radar_boxes
 from m3det.structures import Boxes3D
 
-__all__ = ["KittiLabels", "parse_label_text", "read_labels", "to_boxes3d", "Field2"]
+__all__ = ["KittiLabels", "parse_label_text", "read_labels", "to_boxes3d", "check_track_ids", "Field2"]
 
 MIN_FIELDS = 15
 MAX_FIELDS = 16
@@ -154,3 +154,17 @@ def to_boxes3d(labels: KittiLabels, T_camera_radar: np.ndarray, field2: Field2,
     boxes = camera_to_radar_boxes(labels.loc, labels.dims_hwl, labels.rotation_y, T_camera_radar)
     return Boxes3D(boxes=boxes, names=labels.names, scores=labels.score, boxes_2d=labels.boxes_2d,
                    track_ids=track_ids, occluded=labels.occluded, moving=moving)
+
+
+def check_track_ids(track_ids: np.ndarray, path: str | Path | None, remedy: str) -> None:
+    """Tracking needs field 2 to tell a frame's objects apart: a repeated id means the file carries none (plain
+    KITTI labels with 0 there, VoD's 0/1 flags), and the CLEAR MOT matcher cannot pair objects by it.
+
+    Raises:
+        DataError: naming the file, for two objects with the same track id; ``remedy`` ends the message.
+    """
+    ids, counts = np.unique(np.asarray(track_ids), return_counts=True)
+    if len(ids) and counts.max() > 1:
+        i = int(np.argmax(counts))
+        raise DataError(path, f"label field 2 gives track id {ids[i]} to {counts[i]} objects: expected a per-object "
+                              f"track id ({remedy})")

@@ -6,7 +6,7 @@ import math
 from pathlib import Path
 
 from m3det.config import Config, DataConfig
-from m3det.data.dataset import KittiLayoutDataset
+from m3det.data.dataset import PARTS, KittiLayoutDataset, require_root
 from m3det.data.sidecar import SIDECAR_NAME, read_sidecar
 from m3det.data.tj4d import TJ4DDataset
 from m3det.data.vod import RADAR_FOLDER_SPELLINGS, VoDDataset
@@ -22,16 +22,30 @@ def detect_dataset(root: str | Path) -> str | None:
     """``vod`` / ``tj4d`` from the root's sidecar or layout; None when the layout does not tell.
 
     A sidecar's ``dataset`` decides; else VoD sensor folders (``radar/``, ``lidar/``, ...) mean VoD and
-    ``training/velodyne`` means TJ4DRadSet.
+    ``training/velodyne`` means TJ4DRadSet, unless the root is a VoD sensor folder itself (:func:`_vod_sensor_folder`):
+    that is VoD, whose reader then asks for the parent.
+
+    Raises:
+        DataError: the root does not exist or is not a folder; a malformed sidecar.
     """
     root = Path(root)
+    require_root(root)  # a mistyped path is not an unknown layout
     if (root / SIDECAR_NAME).is_file():
         return read_sidecar(root / SIDECAR_NAME).dataset
-    vod = any((root / name).is_dir() for name in _VOD_FOLDERS)
-    tj4d = (root / "training" / "velodyne").is_dir()
+    kitti = (root / "training" / "velodyne").is_dir()
+    sensor_folder = kitti and _vod_sensor_folder(root)
+    vod = sensor_folder or any((root / name).is_dir() for name in _VOD_FOLDERS)
+    tj4d = kitti and not sensor_folder
     if vod != tj4d:
         return "vod" if vod else "tj4d"
     return None
+
+
+def _vod_sensor_folder(root: Path) -> bool:
+    """Whether a KITTI-style root (``training/velodyne``) is a VoD sensor folder such as ``radar/`` given in place of
+    its parent: by its name, or by per-frame pose files (TJ4DRadSet has none). Not by the .bin sizes: a frame of
+    N x 7 floats can also be a whole number of 8-float rows."""
+    return root.name in _VOD_FOLDERS or any((root / part / "pose").is_dir() for part in PARTS)
 
 
 def open_dataset(root: str | Path, cfg: DataConfig | Config | None = None, *, dataset: str | None = None,
@@ -42,12 +56,11 @@ def open_dataset(root: str | Path, cfg: DataConfig | Config | None = None, *, da
     ``cfg``'s ``data.dataset``.
 
     Raises:
-        DataError: the root is missing, or its type cannot be told and no config names it.
+        DataError: the root is missing or not a folder, or its type cannot be told and no config names it.
         ConfigError: ``cfg`` is for another dataset type than the root's.
     """
     root = Path(root)
-    if not root.is_dir():
-        raise DataError(root, "dataset root is not a folder")
+    require_root(root)
     data = cfg.data if isinstance(cfg, Config) else cfg
     kind = dataset or detect_dataset(root) or (data.dataset if data is not None else None)
     if kind not in READERS:

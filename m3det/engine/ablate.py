@@ -396,9 +396,7 @@ def _open_val_split(stage1: Path, data: Path, overrides: list[str]):
     if cfg1.training.num_threads:
         torch.set_num_threads(cfg1.training.num_threads)
     ds = open_dataset(data, cfg1, load_images=Pipeline(cfg1, train=False).use_camera)
-    val_ids = ds.frame_ids(cfg1.training.val_split)
-    if not val_ids:
-        raise DataError(ds.root, f"split {cfg1.training.val_split!r} lists no frames")
+    val_ids = ds.frame_ids(cfg1.training.val_split, non_empty=True)
     return cfg1, ds, val_ids
 
 

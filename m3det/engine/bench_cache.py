@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
             root = tmp / "synth"
             generate(SynthConfig(clips=1, frames=max(2, args.frames), seed=cfg.training.seed), root)
         ds = open_dataset(root, cfg, load_images=Pipeline(cfg, train=False).use_camera)
-        frame_ids = ds.frame_ids(args.split or cfg.training.train_split)[:args.max_frames]
+        frame_ids = ds.frame_ids(args.split or cfg.training.train_split, non_empty=True)[:args.max_frames]
         rows = measure(cfg, stage1, ds, frame_ids, device, feed, tmp)
     print(table(cfg.name, rows))
     print(f"(tracker input: {mode}; device {device})")

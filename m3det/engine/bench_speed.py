@@ -254,7 +254,7 @@ def _bench_one(cfg_name: str | None, overrides: list[str], args: argparse.Namesp
     total = args.warmup + args.frames
     if args.data:
         ds = open_dataset(args.data, cfg, load_images=Pipeline(cfg, train=False).use_camera)
-        frames = load_clip_frames(ds, ds.frame_ids(args.split or cfg.training.val_split), total)
+        frames = load_clip_frames(ds, ds.frame_ids(args.split or cfg.training.val_split, non_empty=True), total)
     else:
         frames = synthetic_clip(cfg, total, tmp / cfg.name, seed=cfg.training.seed)
     return measure_speed(model, frames, cfg, device, args.warmup, args.threads, weights, not args.no_progress,

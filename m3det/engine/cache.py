@@ -454,9 +454,7 @@ def run_cache(cfg: Config, checkpoint: str | Path, data_root: str | Path, out_di
                               "with a stage-1 checkpoint")
         split = split or cfg.training.train_split
         ds = open_dataset(data_root, cfg, load_images=Pipeline(cfg, train=False).use_camera)
-        frame_ids = ds.frame_ids(split)
-        if not frame_ids:
-            raise DataError(ds.root, f"split {split!r} lists no frames")
+        frame_ids = ds.frame_ids(split, non_empty=True)
         summary = build_cache(restored.model, ds, frame_ids, cfg, out_dir, ctx.device, ctx, progress,
                               source=str(checkpoint), split=split, overwrite=overwrite)
         clean = True

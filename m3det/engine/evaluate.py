@@ -28,7 +28,7 @@ from m3det.config import Config
 from m3det.data.dataset import KittiLayoutDataset
 from m3det.data.pipeline import Pipeline
 from m3det.engine.amp import autocast_context
-from m3det.engine.frames import FrameDataset, SkipLog, make_loader
+from m3det.engine.frames import FrameDataset, SkipLog, make_loader, no_label_file
 from m3det.engine.sampler import EpochBatchSampler
 from m3det.errors import DataError
 from m3det.evaluation.filters import filter_detections
@@ -43,6 +43,8 @@ __all__ = ["PredictFn", "stage1_predict", "to_frame_boxes", "predict_frames", "w
 
 PredictFn = Callable[[nn.Module, Batch], Detections]
 """A stage's inference: model and batch -> the batch's decoded detections."""
+SCORED = "to score against"
+"""Why an evaluated frame needs its label file (the message of a frame without one)."""
 
 
 def stage1_predict(model: nn.Module, batch: Batch) -> Detections:
@@ -72,17 +74,19 @@ def to_frame_boxes(dets: Detections, radar_aug: torch.Tensor, classes: Sequence[
 @torch.no_grad()
 def predict_frames(model: nn.Module, ds: KittiLayoutDataset, frame_ids: Sequence[str], cfg: Config,
                    device: torch.device, predict: PredictFn = stage1_predict, skip: SkipLog | None = None,
-                   progress: bool = True, desc: str = "eval") -> dict[str, tuple[Boxes3D, object]]:
+                   progress: bool = True, desc: str = "eval", labels_for: str | None = None,
+                   ) -> dict[str, tuple[Boxes3D, object]]:
     """``{frame_id: (boxes above the score threshold, original calibration)}`` for the frames that loaded.
 
-    Bad frames follow ``data.on_error`` (``skip`` records them in ``skip``).
+    Bad frames follow ``data.on_error`` (``skip`` records them in ``skip``); with ``labels_for``
+    (:class:`FrameDataset`), so does a frame without a label file.
     """
     skip = skip if skip is not None else SkipLog(cfg.data.on_error)
     by_frames = getattr(predict, "predict_frames", None)
     if by_frames is not None:  # a stage that runs the frames itself, one by one in clip order (stage 2 streams)
         return by_frames(model, ds, frame_ids, cfg, device, skip, progress, desc)
     pipeline = Pipeline(cfg, train=False)
-    dataset = FrameDataset(ds, frame_ids, pipeline, cfg.training.seed)
+    dataset = FrameDataset(ds, frame_ids, pipeline, cfg.training.seed, labels_for)
     sampler = EpochBatchSampler(len(dataset), cfg.training.eval_batch_size, cfg.training.seed, 0, shuffle=False)
     loader = make_loader(dataset, sampler, cfg.training.num_workers, cfg.training.seed)
     was_training = model.training
@@ -168,12 +172,12 @@ def evaluate_split(model: nn.Module, ds: KittiLayoutDataset, frame_ids: Sequence
     """
     t0 = time.perf_counter()
     skip = SkipLog(cfg.data.on_error)
-    preds = predict_frames(model, ds, frame_ids, cfg, device, predict, skip, progress, desc)
+    preds = predict_frames(model, ds, frame_ids, cfg, device, predict, skip, progress, desc, SCORED)
     gt = {}
-    for fid in list(preds):
+    for fid in list(preds):  # a stage that streams the frames itself (stage 2) predicts unlabelled ones too
         labels = ds.raw_labels(fid)
         if labels is None:
-            skip.handle([(fid, str(ds.root), f"frame {fid} has no label file (label_2/{fid}.txt) to score against")])
+            skip.handle([(fid, *no_label_file(ds, fid, SCORED))])
             del preds[fid]
             continue
         gt[fid] = labels

@@ -23,7 +23,12 @@ from m3det.data.pipeline import Pipeline, Sample, collate
 from m3det.errors import DataError
 from m3det.structures import Batch, Frame
 
-__all__ = ["LoadedItem", "LoadedBatch", "FrameDataset", "collate_items", "SkipLog", "make_loader"]
+__all__ = ["LoadedItem", "LoadedBatch", "FrameDataset", "collate_items", "SkipLog", "make_loader", "no_label_file"]
+
+
+def no_label_file(ds: KittiLayoutDataset, frame_id: str, purpose: str) -> tuple[str, str]:
+    """``(path, problem)`` of a frame that has no label file, which it needs ``purpose`` (``"to train on"``)."""
+    return str(ds.root), f"frame {frame_id} has no label file (label_2/{frame_id}.txt) {purpose}"
 
 
 @dataclass
@@ -59,13 +64,18 @@ class FrameDataset(Dataset):
         frame_ids: the split's frames.
         pipeline: the train or eval pipeline.
         seed: seeds the per-frame augmentation generators (with ``epoch`` and the index).
+        labels_for: why every frame needs its label file (``"to train on"``): a frame without one is then a bad
+            frame (``data.on_error``), never batched with labelled ones. None: the samples carry no targets, so
+            frames with and without labels batch together (prediction).
     """
 
-    def __init__(self, ds: KittiLayoutDataset, frame_ids: Sequence[str], pipeline: Pipeline, seed: int):
+    def __init__(self, ds: KittiLayoutDataset, frame_ids: Sequence[str], pipeline: Pipeline, seed: int,
+                 labels_for: str | None = None):
         self.ds = ds
         self.frame_ids = list(frame_ids)
         self.pipeline = pipeline
         self.seed = seed
+        self.labels_for = labels_for
         self.epoch = 0
         self.needs_image = pipeline.use_camera
 
@@ -82,6 +92,10 @@ class FrameDataset(Dataset):
         if self.needs_image and frame.image is None:
             raise DataError(self.ds.root, f"frame {fid} has no image (image_2/{fid}.jpg or .png), "
                                           "but the model's camera branch needs one")
+        if frame.labels is None and self.labels_for is not None:
+            raise DataError(*no_label_file(self.ds, fid, self.labels_for))
+        if self.labels_for is None:  # prediction: no targets, so a frame without labels batches with the others
+            frame.labels = None
         return frame
 
     def __getitem__(self, index: int) -> LoadedItem:

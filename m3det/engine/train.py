@@ -40,7 +40,7 @@ from m3det.engine.run_dir import RunDir
 from m3det.engine.sampler import EpochBatchSampler
 from m3det.engine.stages import Stage, get_stage
 from m3det.engine.summary import format_summary
-from m3det.errors import ConfigError, DataError
+from m3det.errors import ConfigError
 from m3det.io import atomic_write_json, atomic_write_text
 
 __all__ = ["BEST_METRIC", "TrainResult", "train", "freeze_batchnorm", "load_run_config"]
@@ -125,11 +125,9 @@ class _Trainer:
         cfg, t, ctx = self.cfg, self.t, self.ctx
         pipeline_probe = Pipeline(cfg, train=True)
         self.ds = open_dataset(self.data_root, cfg, load_images=pipeline_probe.use_camera)
-        self.train_ids = self.ds.frame_ids(t.train_split)
-        self.val_ids = self.ds.frame_ids(t.val_split)
-        if not self.train_ids:
-            raise DataError(self.data_root, f"split {t.train_split!r} lists no frames")
-        self.train_set = FrameDataset(self.ds, self.train_ids, pipeline_probe, t.seed)
+        self.train_ids = self.ds.frame_ids(t.train_split, non_empty=True)
+        self.val_ids = self.ds.frame_ids(t.val_split)  # may be empty: no validation then
+        self.train_set = FrameDataset(self.ds, self.train_ids, pipeline_probe, t.seed, labels_for="to train on")
 
         torch.manual_seed(t.seed)
         model = self.stage.build_model(cfg)
@@ -377,7 +375,7 @@ def train(cfg: Config, data_root: str | Path, run_dir: str | Path, stage: str = 
     Raises:
         ConfigError: ``run_dir`` already holds a run (without ``resume``), AMP or SyncBN on the CPU, a resume with
             another world size.
-        DataError: a missing split, or a bad frame under ``data.on_error: raise``.
+        DataError: a missing or empty training split, or a bad frame under ``data.on_error: raise``.
         CheckpointError: ``resume`` and the ``last`` checkpoint does not load.
     """
     inputs = {"cache": None if cache is None else Path(cache).resolve(),

@@ -137,11 +137,11 @@ def read_label_file(path: str | Path, require_score: bool = False) -> KittiLabel
     return labels
 
 
-def frame_ids_in(folder: str | Path) -> list[str]:
-    """Sorted stems of the ``*.txt`` files directly in ``folder``."""
+def frame_ids_in(folder: str | Path, what: str = "label") -> list[str]:
+    """Sorted stems of the ``*.txt`` files directly in ``folder`` (of ``what`` files, for the error)."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise DataError(folder, "not a folder of KITTI label files")
+        raise DataError(folder, f"not a folder of KITTI {what} files")
     return sorted(p.stem for p in folder.glob("*.txt") if p.is_file())
 
 
@@ -150,16 +150,18 @@ def read_label_folder(folder: str | Path, frame_ids: Iterable[str] | None = None
     """``{frame_id: KittiLabels}`` for the given frames, or for every ``*.txt`` in the folder.
 
     Raises:
-        DataError: the folder does not exist, a requested frame has no file, or a file is malformed.
+        DataError: the folder does not exist, a requested frame has no file, or a file is malformed; named as
+            detection files with ``require_score``.
     """
     folder = Path(folder)
-    ids = frame_ids_in(folder) if frame_ids is None else list(frame_ids)
+    what = "detection" if require_score else "label"
+    ids = frame_ids_in(folder, what) if frame_ids is None else list(frame_ids)
     if frame_ids is not None and not folder.is_dir():
-        raise DataError(folder, "not a folder of KITTI label files")
+        raise DataError(folder, f"not a folder of KITTI {what} files")
     out: dict[str, KittiLabels] = {}
     for fid in ids:
         path = folder / f"{fid}.txt"
         if not path.is_file():
-            raise DataError(path, f"no label file for frame {fid}")
+            raise DataError(path, f"no {what} file for frame {fid}")
         out[fid] = read_label_file(path, require_score=require_score)
     return out

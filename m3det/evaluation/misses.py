@@ -307,7 +307,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"bench misses: data.label_field2 is {cfg.data.label_field2!r}; it follows objects "
                           "through frames by track id, so it needs labels whose second field is one (track_id)")
     ds = open_dataset(args.data, cfg, load_images=False)
-    fids = ds.frame_ids(args.split or cfg.training.val_split)
+    fids = ds.frame_ids(args.split or cfg.training.val_split, non_empty=True)
     clips = stream_order(ds, fids)
     ev = cfg.evaluation
     objects = object_frames(clips, {f: lab for f in fids if (lab := ds.raw_labels(f)) is not None},

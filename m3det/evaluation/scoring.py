@@ -106,7 +106,7 @@ def score_folders(gt_dir: str | Path, det_dir: str | Path, protocol: Protocol, e
     Raises:
         DataError: a missing folder, no detection files, a detection frame without a GT file, or a malformed line.
     """
-    frame_ids = frame_ids_in(det_dir)
+    frame_ids = frame_ids_in(det_dir, "detection")
     if not frame_ids:
         raise DataError(det_dir, "no detection files (*.txt) in this folder")
     det = read_label_folder(det_dir, frame_ids, require_score=True)

@@ -94,6 +94,7 @@ def _fmt(v) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from m3det.data.labels import check_track_ids
     from m3det.data.registry import open_dataset
     from m3det.evaluation.kitti_format import write_detections
     from m3det.io import atomic_write_json
@@ -104,11 +105,14 @@ def run(args: argparse.Namespace) -> int:
     frame_ids = [f for c in ds.clips() for f in c.frame_ids]
     if ds.label_field2 != "track_id":
         raise DataError(args.data, "labels carry no track ids (data.label_field2 is not track_id)")
+    setting = f"label_field2 in {ds.sidecar.path}" if ds.sidecar else "data.label_field2"
     gt, calibs = {}, {}
     for fid in frame_ids:
         frame = ds.read(fid)
         if frame.labels is None:
             raise DataError(args.data, f"frame {fid} has no label file")
+        check_track_ids(frame.labels.track_ids, ds.label_file(fid),
+                        f"{setting} is track_id; for labels without track ids set it to moving")
         gt[fid] = map_class_names(frame.labels, cfg.data.class_map).with_names_in(cfg.data.classes)
         calibs[fid] = frame.calib
     n_gt = sum(len(g) for g in gt.values())

@@ -14,7 +14,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from m3det.data.labels import to_boxes3d
+from m3det.data.labels import check_track_ids, to_boxes3d
 from m3det.evaluation.kitti_format import read_label_file
 from m3det.errors import DataError
 from m3det.geometry.bev import fg_grid
@@ -77,7 +77,8 @@ def read_gt_tracks(gt_dir: str | Path, ds, frame_ids: Iterable[str], cfg) -> dic
     """``{frame_id: Boxes3D}`` radar-frame ground truth with track ids (label field 2), configured classes only.
 
     Raises:
-        DataError: a frame without a label file, a malformed file, or a field 2 that is not a track id.
+        DataError: a frame without a label file, a malformed file, or a field 2 that is not a track id (a repeated
+            one included).
     """
     gt_dir = Path(gt_dir)
     if not gt_dir.is_dir():
@@ -88,6 +89,7 @@ def read_gt_tracks(gt_dir: str | Path, ds, frame_ids: Iterable[str], cfg) -> dic
         if not path.is_file():
             raise DataError(path, f"no ground-truth label file for frame {fid}")
         boxes = to_boxes3d(read_label_file(path), ds.read_calib(fid).T_camera_radar, "track_id", path)
+        check_track_ids(boxes.track_ids, path, "tracks are scored against labels with track ids only")
         out[fid] = map_class_names(boxes, cfg.data.class_map).with_names_in(cfg.data.classes)
     return out
 

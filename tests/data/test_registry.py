@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from m3det import config
+from m3det.cli import main
 from m3det.data.registry import detect_dataset, open_dataset
 from m3det.data.tj4d import TJ4DDataset
 from m3det.data.vod import VoDDataset
@@ -41,6 +43,30 @@ def test_config_for_the_other_dataset(vod_root):
         open_dataset(vod_root, config.load("tj4d"))
 
 
-def test_missing_root(tmp_path):
-    with pytest.raises(DataError, match="not a folder"):
-        open_dataset(tmp_path / "nope")
+def test_missing_root(tmp_path, capsys):
+    missing = tmp_path / "nope"
+    for call in (lambda: open_dataset(missing), lambda: detect_dataset(missing)):
+        with pytest.raises(DataError, match="dataset root does not exist"):
+            call()
+    (tmp_path / "file").write_text("")
+    with pytest.raises(DataError, match="dataset root is not a folder"):
+        detect_dataset(tmp_path / "file")
+    # the commands that detect the type themselves (no --dataset) say so too, not "cannot tell the dataset type"
+    for argv in (["inspect", str(missing)], ["track", "--data", str(missing), "--det", str(tmp_path)]):
+        assert main(argv) == 2
+        assert capsys.readouterr().err.strip().endswith(f"error: {missing}: dataset root does not exist")
+
+
+def test_vod_radar_folder_given_itself_is_not_read_as_tj4d(vod_copy, layout, tmp_path, capsys):
+    """Its layout (training/velodyne) is TJ4DRadSet's; its name or its pose files tell it apart, whatever the size
+    of its .bin files: 8 points x 7 floats are also a whole number of TJ4DRadSet's 8-float rows."""
+    radar = vod_copy(frames=("00549",)) / "radar"
+    layout.replace_with_text(radar / "training" / "velodyne" / "00549.bin", np.zeros((8, 7), "<f4").tobytes())
+    hint = "this looks like a radar folder itself; pass its parent"
+    assert detect_dataset(radar) == "vod"
+    with pytest.raises(DataError, match=hint):
+        open_dataset(radar)
+    renamed = radar.rename(tmp_path / "scans")  # not a VoD folder name: its pose/ folder tells
+    assert detect_dataset(renamed) == "vod"
+    assert main(["inspect", str(renamed)]) == 2
+    assert hint in capsys.readouterr().err

@@ -8,11 +8,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from m3det import config
+from m3det.cli import main
 from m3det.data.pipeline import Pipeline
 from m3det.data.registry import open_dataset
+from m3det.engine.checkpoint import save_checkpoint
 from m3det.engine.frames import FrameDataset, SkipLog, collate_items
+from m3det.engine.stages import get_stage
 from m3det.engine.train import train
 from m3det.errors import DataError
 
@@ -36,6 +40,10 @@ def _image(root: Path, fid: str) -> Path:
     return root / "radar" / "training" / "image_2" / f"{fid}.jpg"
 
 
+def _label(root: Path, fid: str) -> Path:
+    return root / "radar" / "training" / "label_2" / f"{fid}.txt"
+
+
 def corrupt_bin(root: Path, fid: str) -> Path:
     path = _bin(root, fid)
     path.write_bytes(path.read_bytes()[:-3])  # not a whole number of 7 x float32 rows
@@ -52,6 +60,12 @@ def nan_points(root: Path, fid: str) -> Path:
 
 def missing_image(root: Path, fid: str) -> Path:
     path = _image(root, fid)
+    path.unlink()
+    return path
+
+
+def missing_label(root: Path, fid: str) -> Path:
+    path = _label(root, fid)
     path.unlink()
     return path
 
@@ -116,3 +130,87 @@ def test_skip_in_training_and_validation_counts_and_reports(tiny_data, tmp_path,
     assert result.last_val["frames"] == len(val_ids) - 1
     written = sorted(p.stem for p in (tmp_path / "run" / "val_detections").glob("*.txt"))
     assert written == sorted(set(val_ids) - {val_ids[1]})
+
+
+def _no_label(fid: str, purpose: str) -> str:
+    return f"frame {fid} has no label file (label_2/{fid}.txt) {purpose}"
+
+
+@pytest.fixture(scope="module")
+def stage1_checkpoint(tmp_path_factory) -> Path:
+    """An untrained tiny stage-1 checkpoint (the tests below need a model to run, not a good one)."""
+    cfg = config.load("tiny")
+    torch.manual_seed(0)
+    model = get_stage("stage1").build_model(cfg)
+    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "stage1.pt",
+                           {"stage": "stage1", "model": model.state_dict(), "config": config.dump(cfg)})
+
+
+def test_frame_without_label_file_is_a_bad_frame_of_its_batch(tiny_data, tmp_path):
+    """Batched with labelled frames it was an unnamed collate error; now it is named and skippable like the others,
+    and prediction (which needs no labels) batches it with the labelled frames."""
+    root = _copy(tiny_data, tmp_path / "data")
+    ids = _split(root, "train")
+    missing_label(root, ids[1])
+    cfg = config.load("tiny", ["data.on_error=skip"])
+    ds = open_dataset(root, cfg)
+    dataset = FrameDataset(ds, ids, Pipeline(cfg, train=True), seed=0, labels_for="to train on")
+    loaded = collate_items([dataset[i] for i in range(3)])
+    assert loaded.frame_ids == [ids[0], ids[2]] and loaded.batch.gt_boxes.shape[0] == 2
+    assert loaded.errors == [(ids[1], str(root), _no_label(ids[1], "to train on"))]
+    unlabelled = FrameDataset(ds, ids, Pipeline(cfg, train=False), seed=0)
+    loaded = collate_items([unlabelled[i] for i in range(3)])
+    assert loaded.frame_ids == ids[:3] and not loaded.errors and loaded.batch.gt_boxes is None
+
+
+def test_missing_label_files_in_training_and_validation(tiny_data, tmp_path):
+    root = _copy(tiny_data, tmp_path / "data").resolve()
+    train_ids, val_ids = _split(root, "train"), _split(root, "val")
+    missing_label(root, train_ids[2])
+    missing_label(root, val_ids[1])
+    with pytest.raises(DataError) as err:
+        train(config.load("tiny", RUN), root, tmp_path / "run", progress=False, print_summary=False)
+    assert str(err.value) == (f"{root}: {_no_label(train_ids[2], 'to train on')} "
+                              "(data.on_error: skip would leave bad frames out)")
+    result = train(config.load("tiny", [*RUN, "data.on_error=skip"]), root, tmp_path / "run2", progress=False,
+                   print_summary=False)
+    skipped = result.skipped["by_frame"]
+    assert set(skipped) == {train_ids[2], val_ids[1]}
+    assert skipped[val_ids[1]]["error"] == f"{root}: {_no_label(val_ids[1], 'to score against')}"
+    assert result.last_val["frames"] == len(val_ids) - 1
+
+
+def test_eval_names_the_frame_without_label_file_and_skips_it(stage1_checkpoint, tiny_data, tmp_path, capsys):
+    root = _copy(tiny_data, tmp_path / "data")
+    val_ids = _split(root, "val")
+    missing_label(root, val_ids[1])
+    args = ["eval", "--checkpoint", str(stage1_checkpoint), "--data", str(root), "--split", "val", "--no-progress",
+            "--set", "training.eval_batch_size=4"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"m3det eval: error: {root}: {_no_label(val_ids[1], 'to score against')} "
+                   "(data.on_error: skip would leave bad frames out)")
+    assert main([*args, "--set", "data.on_error=skip"]) == 0
+    out = capsys.readouterr().out
+    assert f"{len(val_ids) - 1} frames" in out and "skipped 1 bad frame(s), 1 time(s)" in out
+
+
+def test_an_empty_split_is_one_clean_error(stage1_checkpoint, tiny_data, tmp_path, capsys):
+    """eval, train, cache and bench misses refuse a split file that lists no frame with the same message."""
+    root = _copy(tiny_data, tmp_path / "data").resolve()
+    split = root / "radar" / "ImageSets" / "emptysplit.txt"
+    split.write_text("\n")
+    want = f"{split}: split 'emptysplit' lists no frames"
+    with pytest.raises(DataError) as err:
+        train(config.load("tiny", [*RUN, "training.train_split=emptysplit"]), root, tmp_path / "run",
+              progress=False, print_summary=False)
+    assert str(err.value) == want
+    ckpt, labels = str(stage1_checkpoint), str(root / "radar" / "training" / "label_2")
+    for argv in (["eval", "--checkpoint", ckpt, "--data", str(root), "--split", "emptysplit"],
+                 ["cache", "--checkpoint", ckpt, "--data", str(root), "--split", "emptysplit", "--out",
+                  str(tmp_path / "cache")],
+                 ["bench", "misses", "--data", str(root), "--det", labels, "--split", "emptysplit"]):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.endswith(f"error: {want}"), err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "cache").exists()

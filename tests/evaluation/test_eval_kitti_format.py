@@ -86,3 +86,8 @@ def test_missing_frame_and_missing_folder(tmp_path):
         read_label_folder(tmp_path, ["00001", "00002"])
     with pytest.raises(DataError, match="not a folder"):
         read_label_folder(tmp_path / "nope")
+    # detection folders (scores required) are named as such
+    with pytest.raises(DataError, match="no detection file for frame 00002"):
+        read_label_folder(tmp_path, ["00001", "00002"], require_score=True)
+    with pytest.raises(DataError, match="not a folder of KITTI detection files"):
+        read_label_folder(tmp_path / "nope", require_score=True)

@@ -87,6 +87,21 @@ def test_the_labels_as_detections_miss_nothing(tmp_path, capsys):
     assert "| all |" in capsys.readouterr().out
 
 
+def test_a_missing_detection_file_or_folder_is_named_as_such(dropped_car, tmp_path, capsys):
+    """Not as a missing label file: the labels are there, the detection file is not."""
+    import shutil
+
+    data, det, _, _ = dropped_car
+    partial = tmp_path / "det"
+    shutil.copytree(det, partial)
+    gone = partial / f"{sorted(p.stem for p in partial.glob('*.txt'))[2]}.txt"
+    gone.unlink()
+    for folder, problem in ((partial, f"{gone}: no detection file for frame {gone.stem}"),
+                            (tmp_path / "nope", f"{tmp_path / 'nope'}: not a folder of KITTI detection files")):
+        assert main(["bench", "misses", "--data", str(data), "--split", "train", "--det", str(folder)]) == 2
+        assert capsys.readouterr().err.strip() == f"m3det bench: error: {problem}"
+
+
 # ------------------------------------------------------------------------------------------ coasting tracks
 def test_coasting_tracks_on_objects_and_held_misses_by_hand():
     from m3det.evaluation.misses import CoastingTrack, count_coasting

@@ -40,3 +40,25 @@ def test_bench_tracker_runs_on_synthetic_data(tmp_path, capsys):
         assert set(res["summary"][wf]) == {"Car", "Pedestrian", "Cyclist"}
     odo = res["runs"]["0"]["radar_ego_motion"]["odometry"]
     assert odo["end_position_error_m"] < 1.0  # 1.1 s of driving from the radar alone
+
+
+def test_bench_tracker_refuses_labels_without_track_ids(tmp_path, capsys):
+    """The sidecar says track_id but field 2 is 0 for every object (plain KITTI labels): one line naming the label
+    file and where label_field2 comes from, before any tracking (it was a motmetrics KeyError)."""
+    from m3det.data.synthetic.config import SynthConfig
+    from m3det.data.synthetic.generate import generate
+
+    root = tmp_path / "synth"
+    generate(SynthConfig(clips=1, frames=3, seed=3, image_width=160, image_height=100), root)
+    labels = sorted((root / "radar" / "training" / "label_2").glob("*.txt"))
+    for path in labels:
+        rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+        path.write_text("".join(" ".join([r[0], "0", *r[2:]]) + "\n" for r in rows))
+    n = len(labels[0].read_text().splitlines())
+    assert n > 1
+    assert main(["bench", "tracker", "--data", str(root)]) == 2
+    captured = capsys.readouterr()
+    assert "labelled objects" not in captured.out
+    assert captured.err.strip() == (f"m3det bench: error: {labels[0]}: label field 2 gives track id 0 to {n} objects: "
+                                    f"expected a per-object track id (label_field2 in {root / 'clips.json'} is "
+                                    "track_id; for labels without track ids set it to moving)")

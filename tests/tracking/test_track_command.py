@@ -136,6 +136,20 @@ def test_track_scores_against_track_ids(tj4d_root, tmp_path):
     assert res2["clips"] == res["clips"]
 
 
+def test_ground_truth_without_track_ids_is_refused_before_tracking(tj4d_root, tmp_path, capsys):
+    """Plain KITTI labels (field 2 is 0 for every object) crashed the CLEAR MOT matcher after the tracking."""
+    root = tmp_path / "tiny"
+    _tiny_dataset(root, tj4d_root, gt_ids=[0, 0])
+    rc = main(["track", "--data", str(root), "--det", str(root / "training" / "det"), "--gt",
+               str(root / "training" / "gt"), "--config", "tj4d", "--world-frame", "sensor"])
+    captured = capsys.readouterr()
+    assert rc == 2 and "tracked" not in captured.out
+    gt_file = root / "training" / "gt" / "010000.txt"
+    assert captured.err.strip() == (f"m3det track: error: {gt_file}: label field 2 gives track id 0 to 2 objects: "
+                                    "expected a per-object track id (tracks are scored against labels with track "
+                                    "ids only)")
+
+
 def test_continuation_adds_the_dropped_car_back_and_keeps_the_input(dropped_car, tmp_path, capsys):
     """Labels as detections (score 1) with one car removed in one frame: the continued files hold input boxes only
     (those the protocol's output filter keeps) plus continued tracks, among them, in that frame, the car's
