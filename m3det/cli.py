@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import sys
-from typing import Sequence
+from typing import Callable, Sequence
 
 from m3det.errors import M3DetError
 
@@ -40,6 +41,45 @@ def add_config_arguments(parser: argparse.ArgumentParser, required: bool = False
                         help="override a config value, e.g. --set training.lr=0.001 (repeatable)")
 
 
+# ------------------------------------------------------------------------------- numeric option types
+def _number(kind: type, ok: Callable[[float], bool], expected: str) -> Callable[[str], float]:
+    """An argparse ``type``: ``kind(text)``, finite and passing ``ok``, else argparse's one-line error."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            value = None
+        if value is None or not math.isfinite(value) or not ok(value):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    return parse
+
+
+positive_float = _number(float, lambda v: v > 0, "a finite number > 0")
+non_negative_float = _number(float, lambda v: v >= 0, "a finite number >= 0")
+probability = _number(float, lambda v: 0 <= v <= 1, "a number in [0, 1]")
+positive_int = _number(int, lambda v: v > 0, "an integer >= 1")
+non_negative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
+
+
+class OrderedPair(argparse.Action):
+    """``nargs=2`` values ``LO HI`` with ``LO <= HI`` (each parsed by the option's ``type``)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if values[0] > values[1]:
+            raise argparse.ArgumentError(self, f"expected LO <= HI, got {values[0]:g} {values[1]:g}")
+        setattr(namespace, self.dest, tuple(values))
+
+
+class _Parser(argparse.ArgumentParser):
+    """A mistake in the arguments is one line, like every other user error (``--help`` shows the usage)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def load_config(args: argparse.Namespace, default: str = "synthetic"):
     """The validated config named by ``--config`` (or ``default``) with the ``--set`` overrides applied."""
     from m3det import config
@@ -48,7 +88,7 @@ def load_config(args: argparse.Namespace, default: str = "synthetic"):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="m3det", description="m3det: multi-frame camera + 4D radar 3D object detection (M3Detection)")
+    parser = _Parser(prog="m3det", description="m3det: multi-frame camera + 4D radar 3D object detection (M3Detection)")
     from m3det import __version__
 
     parser.add_argument("--version", action="version", version=f"m3det {__version__}")

@@ -1,8 +1,10 @@
 """Typed, validated configuration.
 
 Every tunable value lives in ``configs/*.yaml`` and is validated here by pydantic: an unknown key or a wrong
-type is a :class:`~m3det.errors.ConfigError` naming the key path (``model.head.anchors.0.size``). A preset may
-name one ``base:`` file whose values it overrides; ``--set a.b=value`` overrides apply last, on every subcommand.
+type (a non-finite number too) is a :class:`~m3det.errors.ConfigError` naming the key path
+(``model.head.anchors.0.size``) and the file, or the ``--set`` that caused it. A preset may name one ``base:`` (a
+preset name, or a file beside it or among the presets) whose values it overrides; ``--set a.b=value`` overrides
+apply last, on every subcommand.
 
 Sections: ``data``, ``model`` (stage 1 and stage 2), ``tracking``, ``training``, ``evaluation``, ``cache``.
 """
@@ -45,7 +47,8 @@ PRESETS_DIR = Path(__file__).resolve().parent / "configs"
 class _Strict(BaseModel):
     """Base of every section: unknown keys are errors, values are validated on assignment too."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    # allow_inf_nan=False: a ``--set training.lr=inf`` or ``.nan`` in a preset is a mistake, never a setting
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------------------------- data
@@ -677,6 +680,19 @@ def resolve_preset(path: str | Path) -> Path:
     raise ConfigError(f"{path}: config file not found")
 
 
+def _resolve_base(path: Path, base: Any) -> Path:
+    """The file ``base:`` of ``path`` names: a preset name (``vod``), else a path relative to ``path``'s folder,
+    else one in the presets folder (so a copied preset's ``base: vod.yaml`` still finds the packaged one)."""
+    if not isinstance(base, str) or not base.strip():
+        raise ConfigError(f"{path}: base: expected a preset name or a YAML file path, got {base!r}")
+    b = Path(base)
+    named = [PRESETS_DIR / f"{base}.yaml"] if len(b.parts) == 1 and not b.suffix else []
+    for cand in (*named, path.parent / b, PRESETS_DIR / b):  # an absolute ``b`` stays itself
+        if cand.is_file():
+            return cand
+    raise ConfigError(f"{path}: base: {base!r} is neither a preset nor a file beside {path.name}")
+
+
 def parse_overrides(overrides: Sequence[str] | None) -> dict:
     """``["a.b=1", "c=[1, 2]"]`` -> nested dict; values are parsed as YAML scalars/lists."""
     out: dict = {}
@@ -724,13 +740,30 @@ def _apply_list_indices(raw: dict, over: dict) -> dict:
     return rec(out, over, "")
 
 
+def _override_source(err: ValidationError, raw: dict, overrides: Sequence[str], source: str) -> str:
+    """What the error message names: the ``--set KEY=VALUE`` whose key path holds (or lies under) the failing one,
+    else all of them when ``raw`` validates without them, else ``source`` (the file)."""
+    loc = [str(p) for p in err.errors()[0]["loc"]]
+    for item in overrides:
+        key = item.split("=", 1)[0].strip().split(".")
+        n = min(len(key), len(loc))
+        if loc and key[:n] == loc[:n]:
+            return f"--set {item}"
+    try:
+        Config.model_validate(raw)
+    except ValidationError:
+        return source
+    return " ".join(f"--set {item}" for item in overrides)
+
+
 def load_dict(raw: dict, overrides: Sequence[str] | None = None, source: str = "<config>") -> Config:
-    """Validate an already-parsed mapping (plus ``--set`` overrides)."""
+    """Validate an already-parsed mapping (plus ``--set`` overrides); an error names the override that caused it."""
     merged = _apply_list_indices(raw, parse_overrides(overrides))
     try:
         return Config.model_validate(merged)
     except ValidationError as err:
-        raise ConfigError(_validation_message(err, source)) from None
+        where = _override_source(err, raw, overrides, source) if overrides else source
+        raise ConfigError(_validation_message(err, where)) from None
 
 
 def load(path: str | Path, overrides: Sequence[str] | None = None) -> Config:
@@ -739,10 +772,11 @@ def load(path: str | Path, overrides: Sequence[str] | None = None) -> Config:
     raw = _read_yaml(p)
     base = raw.pop("base", None)
     if base is not None:
-        bp = resolve_preset(p.parent / base if not Path(base).is_absolute() else base)
+        bp = _resolve_base(p, base)
         base_raw = _read_yaml(bp)
         if "base" in base_raw:
-            raise ConfigError(f"{bp}: base: may be used one level deep only")
+            raise ConfigError(f"{p}: base: {base} ({bp}) has a base: of its own; base: may be used one level deep "
+                              "only")
         raw = _deep_merge(base_raw, raw)
     return load_dict(raw, overrides, source=str(p))
 

@@ -68,3 +68,51 @@ def test_a_torchrun_rank_exits_at_once_with_its_code(tmp_path, world_size, final
     done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "label_field2" in done.stderr
     assert ("FINALISED" in done.stdout) is finalised and ("RETURNED 2" in done.stdout) is finalised
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["bench", "speed", "--frames", "0", "--warmup", "0"],
+     "bench speed: error: argument --frames: expected an integer >= 1, got '0'"),
+    (["bench", "speed", "--frames", "-3"], "bench speed: error: argument --frames: expected an integer >= 1, got '-3'"),
+    (["bench", "speed", "--threads", "0"], "bench speed: error: argument --threads: expected an integer >= 1, got '0'"),
+    (["bench", "speed", "--warmup", "1.5"],
+     "bench speed: error: argument --warmup: expected an integer >= 0, got '1.5'"),
+    (["bench", "tracker", "--data", "D", "--pos-sigma", "-1"],
+     "bench tracker: error: argument --pos-sigma: expected a finite number >= 0, got '-1'"),
+    (["bench", "tracker", "--data", "D", "--fp-rate", "-1"],
+     "bench tracker: error: argument --fp-rate: expected a finite number >= 0, got '-1'"),
+    (["bench", "tracker", "--data", "D", "--tp-score", "0.9", "0.1"],
+     "bench tracker: error: argument --tp-score: expected LO <= HI, got 0.9 0.1"),
+    (["bench", "tracker", "--data", "D", "--drop", "1.5"],
+     "bench tracker: error: argument --drop: expected a number in [0, 1], got '1.5'"),
+    (["bench", "tracker", "--data", "D", "--max-distance", "nan"],
+     "bench tracker: error: argument --max-distance: expected a finite number > 0, got 'nan'"),
+    (["bench", "misses", "--data", "D", "--det", "X", "--score", "nan"],
+     "bench misses: error: argument --score: expected a number in [0, 1], got 'nan'"),
+    (["track", "--data", "D", "--det", "X", "--max-distance", "nan"],
+     "track: error: argument --max-distance: expected a finite number > 0, got 'nan'"),
+    (["export", "--stage", "stage1", "--format", "torchscript", "--out", "X", "--tolerance", "0"],
+     "export: error: argument --tolerance: expected a finite number > 0, got '0'"),
+    (["ablate", "--table", "t", "--data", "D", "--out", "O", "--jobs", "0"],
+     "ablate: error: argument --jobs: expected an integer >= 1, got '0'"),
+], ids=lambda v: " ".join(v) if isinstance(v, list) else "")
+def test_bad_numeric_options_are_one_line_errors_at_parsing(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(argv)
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.splitlines() == [f"m3det {message}"]
+
+
+def test_numeric_option_types_keep_valid_values():
+    args = cli.build_parser().parse_args(["bench", "tracker", "--data", "D", "--tp-score", "0.2", "0.2",
+                                          "--pos-sigma", "0", "--max-distance", "1e-3"])
+    assert args.tp_score == (0.2, 0.2) and args.pos_sigma == 0.0 and args.max_distance == 1e-3
+    assert args.fp_score == (0.05, 0.3)  # the default is not passed through the action
+
+
+def test_demo_checks_its_device_before_generating_data(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert cli.main(["demo", "--device", "tpu", "--out", str(out), "--no-progress"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "m3det demo: error: --device tpu: not a torch device (cpu, cuda, cuda:1, ...)"]
+    assert not out.exists()

@@ -17,8 +17,9 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
 
 
-def setup_model(args: argparse.Namespace, load_images: bool | None = None):
-    """(config, dataset reader, restored model, device) for a checkpoint command; prints a partial load."""
+def setup_model(args: argparse.Namespace, load_images: bool | None = None, expect: str | None = None):
+    """(config, dataset reader, restored model, device) for a checkpoint command; prints a partial load.
+    ``expect``: the stage the checkpoint must hold (None: any)."""
     from m3det.cli import load_config
     from m3det.data.pipeline import Pipeline
     from m3det.data.registry import open_dataset
@@ -31,7 +32,7 @@ def setup_model(args: argparse.Namespace, load_images: bool | None = None):
 
         torch.set_num_threads(cfg.training.num_threads)
     device = resolve_device(args.device)
-    restored = restore_model(cfg, args.checkpoint, device, allow_partial=args.allow_partial)
+    restored = restore_model(cfg, args.checkpoint, device, allow_partial=args.allow_partial, expect=expect)
     if not restored.report.complete:
         print(f"--allow-partial: loaded {restored.report.loaded} tensors; skipped:")
         for line in restored.report.lines():

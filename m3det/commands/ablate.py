@@ -13,7 +13,7 @@ HELP = "train and evaluate the variants of an ablation table (paper Tables VI-IX
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3det.cli import add_config_arguments
+    from m3det.cli import add_config_arguments, positive_int
 
     parser.add_argument("--table", required=True, metavar="NAME",
                         help="table of the ablations file: components, goa, lga, length, controls")
@@ -24,11 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder for the runs, caches and the table (an interrupted ablation continues there)")
     parser.add_argument("--stage1", metavar="CKPT",
                         help="stage-1 checkpoint to build on (default: train one from --config into OUT/stage1)")
-    parser.add_argument("--seeds", type=int, default=None, help="seeds per trained row (default: the table's)")
+    parser.add_argument("--seeds", type=positive_int, default=None, help="seeds per trained row (default: the table's)")
     parser.add_argument("--markdown", metavar="FILE", help="also write the table (markdown) to FILE")
     parser.add_argument("--device", default="auto", help="auto (GPU when visible), cpu, cuda, ...")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+    parser.add_argument("--jobs", type=positive_int, default=1, metavar="N",
                         help="train N runs (a row's seeds count one each) at a time, one process each (set "
                              "training.num_threads so that N x threads fits the cores); default 1")
     add_config_arguments(parser)
@@ -42,10 +42,6 @@ def run(args: argparse.Namespace) -> int:
     tables = load_tables(args.tables or ABLATIONS_FILE)
     if args.table not in tables:
         raise ConfigError(f"--table {args.table}: no such table (available: {', '.join(tables)})")
-    if args.seeds is not None and args.seeds < 1:
-        raise ConfigError("--seeds must be at least 1")
-    if args.jobs < 1:
-        raise ConfigError("--jobs must be at least 1")
     report = run_ablation(args.table, tables[args.table], args.data, args.out, stage1=args.stage1,
                           config=args.config, overrides=args.overrides, seeds=args.seeds, device=args.device,
                           progress=not args.no_progress, jobs=args.jobs)

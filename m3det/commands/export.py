@@ -25,7 +25,7 @@ sizes; the check's figures go to FILE.json. Exit code 1 when an output differs b
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3det.cli import add_config_arguments
+    from m3det.cli import add_config_arguments, positive_float
 
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", metavar="CKPT", help="weights to export (its config is used without --config)")
     parser.add_argument("--data", metavar="DIR",
                         help="stage1: trace and check on the first frames of this dataset instead of synthetic ones")
-    parser.add_argument("--tolerance", type=float, default=DEFAULT_TOLERANCE, metavar="T",
+    parser.add_argument("--tolerance", type=positive_float, default=DEFAULT_TOLERANCE, metavar="T",
                         help=f"largest accepted |exported - PyTorch| (default {DEFAULT_TOLERANCE:g})")
     add_config_arguments(parser)
 
@@ -60,8 +60,6 @@ def run(args: argparse.Namespace) -> int:
     from m3det.errors import ConfigError
     from m3det.io import atomic_write_json
 
-    if args.tolerance <= 0:
-        raise ConfigError("--tolerance must be positive")
     if args.config:
         cfg = load_config(args)
     elif args.checkpoint:

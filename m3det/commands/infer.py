@@ -26,11 +26,7 @@ def run(args: argparse.Namespace) -> int:
     from m3det.commands._model_args import setup_model
     from m3det.engine.infer import infer_clip
 
-    from m3det.errors import ConfigError
-
-    cfg, ds, restored, device = setup_model(args, load_images=True)
-    if args.stage and args.stage != restored.stage.name:
-        raise ConfigError(f"--stage {args.stage}: {args.checkpoint} is a {restored.stage.name} checkpoint")
+    cfg, ds, restored, device = setup_model(args, load_images=True, expect=args.stage)
     report = infer_clip(restored.model, ds, args.clip, cfg, device, args.out, restored.stage.predict,
                         progress=not args.no_progress)
     print(f"clip {report.clip}: {report.frames} frames, {report.detections} detections in {report.seconds:.1f} s "

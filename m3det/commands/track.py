@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from m3det.cli import add_config_arguments, load_config
+from m3det.cli import add_config_arguments, load_config, positive_float, probability
 from m3det.data.registry import detect_dataset, open_dataset
 from m3det.errors import ConfigError, DataError
 
@@ -25,9 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", choices=["vod", "tj4d"], help="dataset type (default: detected from the layout)")
     parser.add_argument("--world-frame", choices=["pose", "radar_ego_motion", "sensor"],
                         help="tracker world frame (default: the config's tracking.world_frame)")
-    parser.add_argument("--max-distance", type=float, default=1.0, metavar="M",
+    parser.add_argument("--max-distance", type=positive_float, default=1.0, metavar="M",
                         help="with --gt: BEV centre distance (m) up to which a track box matches a label (default 1)")
-    parser.add_argument("--min-track-score", type=float, default=0.0, metavar="S",
+    parser.add_argument("--min-track-score", type=probability, default=0.0, metavar="S",
                         help="with --gt: score only tracks whose mean matched-detection score is at least S")
     parser.add_argument("--amota", action="store_true",
                         help="with --gt: also AMOTA per class (nuScenes style: 40 recall targets over the track "
@@ -68,8 +68,6 @@ def run(args: argparse.Namespace) -> int:
     kind = kind or cfg.data.dataset
     if cfg.data.dataset != kind:
         raise ConfigError(f"data.dataset: {cfg.data.dataset!r} in the config, but {args.data} is read as {kind}")
-    if args.max_distance <= 0:
-        raise ConfigError("--max-distance must be positive")
     if args.amota and not args.gt:
         raise ConfigError("--amota scores the tracks against --gt DIR: pass --gt DIR")
     if args.continuation and Path(args.continuation).resolve() == Path(args.det).resolve():

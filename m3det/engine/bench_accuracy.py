@@ -442,6 +442,8 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
 
 # ------------------------------------------------------------------------------------------------ command
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3det.cli import positive_int
+
     parser.add_argument("--out", default="runs/bench_accuracy", metavar="DIR",
                         help="folder of the data, runs and tables (an interrupted benchmark continues there)")
     parser.add_argument("--config", default=None, metavar="FILE",
@@ -450,7 +452,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override a benchmark-config value, e.g. --set seeds=5 (repeatable)")
     parser.add_argument("--device", default="auto", help="auto (GPU when visible), cpu, cuda, ...")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+    parser.add_argument("--jobs", type=positive_int, default=1, metavar="N",
                         help="trained runs (and their checkpoints scored on the test world) at a time, one "
                              "process each (the benchmark's runs use 1 thread: N = the cores); default 1")
 
@@ -458,8 +460,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from m3det.io import atomic_write_json
 
-    if args.jobs < 1:
-        raise ConfigError("--jobs must be at least 1")
     acc = load_accuracy_config(args.config, args.overrides)
     figs = run_accuracy(acc, args.out, device=args.device, progress=not args.no_progress, jobs=args.jobs)
     print(figs["markdown"])

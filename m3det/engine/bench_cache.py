@@ -35,7 +35,7 @@ def _size(n: float) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3det.cli import add_config_arguments
+    from m3det.cli import add_config_arguments, positive_int
 
     add_config_arguments(parser, default="synthetic")
     parser.add_argument("--data", metavar="DIR", help="dataset root (default: synthetic frames in a temporary folder)")
@@ -43,8 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", metavar="STAGE1", help="stage-1 checkpoint (default: untrained stage 1)")
     parser.add_argument("--tracker-input", choices=["labels", "stage1"], default=None,
                         help="what the tracker is given (default: labels without --checkpoint, else stage1)")
-    parser.add_argument("--frames", type=int, default=6, help="synthetic frames (one clip) when no --data")
-    parser.add_argument("--max-frames", type=int, default=None, help="cache at most this many frames of the split")
+    parser.add_argument("--frames", type=positive_int, default=6, help="synthetic frames (one clip) when no --data")
+    parser.add_argument("--max-frames", type=positive_int, default=None,
+                        help="cache at most this many frames of the split")
     parser.add_argument("--device", default="auto", help="auto (GPU when visible), cpu, cuda, ...")
 
 
@@ -119,7 +120,6 @@ def run(args: argparse.Namespace) -> int:
     from m3det.data.pipeline import Pipeline
     from m3det.data.registry import open_dataset
     from m3det.engine.distributed import resolve_device
-    from m3det.errors import ConfigError
     from m3det.io import atomic_write_json
     from m3det.models.baseline import build_detector
 
@@ -130,10 +130,7 @@ def run(args: argparse.Namespace) -> int:
     if args.checkpoint:
         from m3det.engine.restore import restore_model
 
-        restored = restore_model(cfg, args.checkpoint, device)
-        if restored.stage.name != "stage1":
-            raise ConfigError(f"--checkpoint {args.checkpoint}: a {restored.stage.name} checkpoint, not stage 1")
-        stage1 = restored.model
+        stage1 = restore_model(cfg, args.checkpoint, device, expect="stage1").model
     else:
         torch.manual_seed(cfg.training.seed)
         stage1 = build_detector(cfg).to(device).eval()

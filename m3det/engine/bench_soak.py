@@ -37,11 +37,11 @@ UNTRAINED_DETECTIONS = 12
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3det.cli import add_config_arguments
+    from m3det.cli import add_config_arguments, positive_int
 
     add_config_arguments(parser, default="tiny")
-    parser.add_argument("--frames", type=int, default=5000, help="frames to stream (default 5000)")
-    parser.add_argument("--clips", type=int, default=2, help="synthetic clips to cycle through (default 2)")
+    parser.add_argument("--frames", type=positive_int, default=5000, help="frames to stream (default 5000)")
+    parser.add_argument("--clips", type=positive_int, default=2, help="synthetic clips to cycle through (default 2)")
     parser.add_argument("--clip-frames", type=int, default=10, help="frames per synthetic clip (default 10)")
     parser.add_argument("--continuous", action="store_true",
                         help="join the passes into one clip that never resets (the caps alone bound memory)")
@@ -130,8 +130,8 @@ def run(args: argparse.Namespace) -> int:
     from m3det.errors import ConfigError
     from m3det.io import atomic_write_json
 
-    if args.frames < 1 or args.clips < 1 or args.clip_frames < 2:
-        raise ConfigError("soak: --frames and --clips must be >= 1 and --clip-frames >= 2")
+    if args.clip_frames < 2:
+        raise ConfigError(f"--clip-frames {args.clip_frames}: expected an integer >= 2")
     overrides = list(args.overrides or [])
     if args.checkpoint is None and not any(s.startswith("model.head.init_prior=") for s in overrides):
         from m3det.engine.bench_speed import random_load_overrides
@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
     if args.checkpoint:
         from m3det.engine.restore import restore_model
 
-        model = restore_model(cfg, args.checkpoint, torch.device("cpu")).model
+        model = restore_model(cfg, args.checkpoint, torch.device("cpu"), expect="stage2").model
     else:
         model = M3Detector(cfg)
     with tempfile.TemporaryDirectory(prefix="m3det-soak-") as tmp:

@@ -216,7 +216,7 @@ def format_speed_table(results: Sequence[SpeedResult]) -> str:
 
 # ------------------------------------------------------------------------------------------------ command
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3det.cli import add_config_arguments
+    from m3det.cli import add_config_arguments, non_negative_int, positive_int
 
     add_config_arguments(parser)  # no default: a --checkpoint brings its own config, random weights use synthetic
     parser.add_argument("--preset", action="append", default=[], metavar="NAME",
@@ -224,12 +224,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", metavar="STAGE2", help="stage-2 checkpoint (default: random weights)")
     parser.add_argument("--data", metavar="DIR", help="dataset root to take a clip from (default: a synthetic clip)")
     parser.add_argument("--split", default=None, help="split to take the clip from (default: training.val_split)")
-    parser.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
+    parser.add_argument("--frames", type=positive_int, default=DEFAULT_FRAMES,
                         help=f"timed frames after the warm-up (default {DEFAULT_FRAMES})")
-    parser.add_argument("--warmup", type=int, default=DEFAULT_WARMUP, help=f"warm-up frames (default {DEFAULT_WARMUP})")
-    parser.add_argument("--threads", type=int, default=DEFAULT_THREADS,
+    parser.add_argument("--warmup", type=non_negative_int, default=DEFAULT_WARMUP,
+                        help=f"warm-up frames (default {DEFAULT_WARMUP})")
+    parser.add_argument("--threads", type=positive_int, default=DEFAULT_THREADS,
                         help=f"torch intra-op threads (default {DEFAULT_THREADS})")
-    parser.add_argument("--dets-per-frame", type=int, default=DEFAULT_DETS_PER_FRAME,
+    parser.add_argument("--dets-per-frame", type=positive_int, default=DEFAULT_DETS_PER_FRAME,
                         help=f"random weights: detections a frame handed to the tracker (default {DEFAULT_DETS_PER_FRAME})")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ... (default cpu)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -244,7 +245,7 @@ def _bench_one(cfg_name: str | None, overrides: list[str], args: argparse.Namesp
 
     if args.checkpoint and cfg_name is None:
         cfg = config_mod.load(args.config, overrides) if args.config else checkpoint_config(args.checkpoint, overrides)
-        model = restore_model(cfg, args.checkpoint, device).model
+        model = restore_model(cfg, args.checkpoint, device, expect="stage2").model
         weights = "checkpoint"
     else:
         cfg = config_mod.load(cfg_name or args.config or "synthetic", [*overrides, *random_load_overrides(args.dets_per_frame)])

@@ -448,10 +448,7 @@ def run_cache(cfg: Config, checkpoint: str | Path, data_root: str | Path, out_di
     try:
         if cfg.training.num_threads:
             torch.set_num_threads(cfg.training.num_threads)
-        restored = restore_model(cfg, checkpoint, ctx.device, allow_partial=allow_partial)
-        if restored.stage.name != "stage1":
-            raise ConfigError(f"--checkpoint {checkpoint}: a {restored.stage.name} checkpoint; the cache is made "
-                              "with a stage-1 checkpoint")
+        restored = restore_model(cfg, checkpoint, ctx.device, allow_partial=allow_partial, expect="stage1")
         split = split or cfg.training.train_split
         ds = open_dataset(data_root, cfg, load_images=Pipeline(cfg, train=False).use_camera)
         frame_ids = ds.frame_ids(split)

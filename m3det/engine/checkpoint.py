@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import pickle
 import random
+import warnings
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -33,6 +35,9 @@ FORMAT = "m3det-checkpoint"
 VERSION = 1
 LISTED_KEYS = 8
 """Keys named per category in an error message before '... and N more'."""
+SNIFF_BYTES = 512
+"""Bytes read to tell what a file that is no checkpoint is instead."""
+LFS_POINTER = b"version https://git-lfs.github.com/spec/"
 
 
 # ----------------------------------------------------------------------------------------------- save
@@ -64,10 +69,16 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
     try:
-        obj = torch.load(path, map_location=map_location, weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: not a readable checkpoint ({first})") from None
+        with warnings.catch_warnings():  # the error below says it; torch would add a second line about jit.load
+            warnings.filterwarnings("ignore", message=".*looks like a TorchScript archive")
+            obj = torch.load(path, map_location=map_location, weights_only=True)
+    # what torch.load raises on bytes that are no (whole) torch.save file: garbage in a pickle stream fails the
+    # unpickler's memo and stack look-ups too (KeyError, IndexError); nothing of m3det runs inside the call
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, KeyError, IndexError) as exc:
+        looks = _looks_like(path)
+        if looks:
+            raise CheckpointError(f"{path}: not an m3det checkpoint: it looks like {looks}") from None
+        raise CheckpointError(f"{path}: not a readable checkpoint ({_load_problem(exc)})") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not an m3det checkpoint (no format: {FORMAT!r} entry)")
     if obj.get("version") != VERSION:
@@ -75,6 +86,53 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not isinstance(obj.get("model"), dict):
         raise CheckpointError(f"{path}: the checkpoint has no model state")
     return obj
+
+
+def _looks_like(path: Path) -> str | None:
+    """What a file torch.load refused is instead, when that is plain from its bytes (else None)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(SNIFF_BYTES)
+    except OSError:
+        return None
+    if not head:
+        return "an empty file"
+    if head.startswith(LFS_POINTER):
+        return "a Git LFS pointer (git lfs pull fetches the file itself)"
+    if zipfile.is_zipfile(path):
+        try:
+            with zipfile.ZipFile(path) as zf:
+                names = zf.namelist()
+        except (zipfile.BadZipFile, OSError):
+            return None
+        # torch.jit.save archives hold the model's code and constants; a torch.save one holds data.pkl alone
+        if any(n.split("/")[1:2] == ["code"] or n.endswith("/constants.pkl") for n in names):
+            return "a TorchScript export (m3det export); pass the checkpoint it was made from"
+        return None
+    lead = head.lstrip().lower()
+    if lead.startswith((b"<!doctype html", b"<html")):
+        return "an HTML page (a web page saved in place of the file)"
+    try:
+        text = head.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        if exc.start < len(head) - 3:  # binary; else only a character cut at SNIFF_BYTES
+            return None
+        text = head[:exc.start].decode("utf-8-sig")
+    if all(c.isprintable() or c.isspace() for c in text):
+        lines = text.strip().splitlines()
+        return f"a text file beginning {lines[0][:40]!r}" if lines else "a blank text file"
+    return None
+
+
+def _load_problem(exc: BaseException) -> str:
+    """torch.load's reason in one line, without its advice to load with ``weights_only=False`` (which would run
+    whatever code the file holds)."""
+    msg = str(exc).strip()
+    if isinstance(exc, (KeyError, IndexError)):  # their text alone is a bare key or "list index out of range"
+        return f"corrupt pickle data: {type(exc).__name__} {msg}"
+    if "WeightsUnpickler error:" in msg:
+        msg = msg.split("WeightsUnpickler error:", 1)[1].strip()
+    return msg.splitlines()[0] if msg else type(exc).__name__
 
 
 # ----------------------------------------------------------------------------------------------- load

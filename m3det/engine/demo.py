@@ -192,6 +192,7 @@ def run_demo(demo: DemoConfig, out: str | Path, seed: int | None = None, progres
     from m3det.engine.train import train
     from m3det.viz.report import write_report
 
+    dev = resolve_device(device)  # a bad --device fails before the data is generated and old steps removed
     seed = int(demo.synth.get("seed", 0) if seed is None else seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -238,7 +239,6 @@ def run_demo(demo: DemoConfig, out: str | Path, seed: int | None = None, progres
     steps["score"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    dev = resolve_device(device)
     model = restore_model(cfg2, out / "stage2" / "checkpoints" / "best.pt", dev).model
     clips = stream_order(ds, ds.frame_ids(cfg2.training.val_split))
     clip_name, fids = max(clips, key=lambda c: len(c[1]))

@@ -43,7 +43,7 @@ import torch
 from torch import nn
 
 from m3det.config import Config
-from m3det.errors import CheckpointError, ConfigError, M3DetError
+from m3det.errors import ConfigError, M3DetError
 from m3det.io import atomic_open, atomic_write_bytes
 from m3det.models.baseline import BaselineDetector, build_detector
 from m3det.models.lss import RadarDepthHint, match_size, project_points
@@ -624,9 +624,7 @@ def build_graph(cfg: Config, stage: str, checkpoint: str | Path | None = None) -
     if checkpoint is not None:
         from m3det.engine.restore import restore_model
 
-        restored = restore_model(cfg, checkpoint, torch.device("cpu"))
-        if restored.stage.name != stage:
-            raise CheckpointError(f"{checkpoint}: a {restored.stage.name} checkpoint, but --stage {stage}")
+        restored = restore_model(cfg, checkpoint, torch.device("cpu"), expect=stage)
         model = restored.model if stage == "stage1" else restored.model.stage2
     else:
         torch.manual_seed(cfg.training.seed)

@@ -14,7 +14,7 @@ from m3det.engine.checkpoint import LoadReport, load_model_state, read_checkpoin
 from m3det.engine.stages import Stage, get_stage
 from m3det.errors import CheckpointError
 
-__all__ = ["RestoredModel", "checkpoint_config", "restore_model"]
+__all__ = ["RestoredModel", "checkpoint_config", "expect_stage", "restore_model"]
 
 
 @dataclass
@@ -37,10 +37,25 @@ def checkpoint_config(path: str | Path, overrides: list[str] | None = None) -> C
     return config_mod.load_dict(yaml.safe_load(text), overrides, source=f"{path} (embedded config)")
 
 
-def restore_model(cfg: Config, path: str | Path, device: torch.device, allow_partial: bool = False) -> RestoredModel:
-    """Build the checkpoint's stage model from ``cfg``, load its weights, move it to ``device``, eval mode."""
+def _stage_of(ckpt: dict) -> str:
+    return str(ckpt.get("stage", "stage1"))
+
+
+def expect_stage(ckpt: dict, path: str | Path, expected: str, option: str = "--checkpoint") -> None:
+    """The one check, and wording, of a checkpoint of another stage than a command needs, before any model is
+    built (whose key mismatch would only say that it does not fit)."""
+    if _stage_of(ckpt) != expected:
+        raise CheckpointError(f"{option} {path}: this is a {_stage_of(ckpt)} checkpoint; pass a {expected} one")
+
+
+def restore_model(cfg: Config, path: str | Path, device: torch.device, allow_partial: bool = False,
+                  expect: str | None = None) -> RestoredModel:
+    """Build the checkpoint's stage model from ``cfg``, load its weights, move it to ``device``, eval mode.
+    ``expect``: the stage the caller needs (``--checkpoint`` of another is an error)."""
     ckpt = read_checkpoint(path, map_location="cpu")
-    stage = get_stage(str(ckpt.get("stage", "stage1")))
+    if expect is not None:
+        expect_stage(ckpt, path, expect)
+    stage = get_stage(_stage_of(ckpt))
     torch.manual_seed(cfg.training.seed)
     model = stage.build_model(cfg)
     report = load_model_state(model, ckpt["model"], allow_partial=allow_partial, source=str(path))

@@ -36,6 +36,7 @@ from m3det.engine.evaluate import EvalReport, evaluate_split
 from m3det.engine.frames import FrameDataset, SkipLog, make_loader
 from m3det.engine.metrics_log import MetricsLog
 from m3det.engine.optim import build_optimizer, build_scheduler
+from m3det.engine.restore import expect_stage
 from m3det.engine.run_dir import RunDir
 from m3det.engine.sampler import EpochBatchSampler
 from m3det.engine.stages import Stage, get_stage
@@ -134,8 +135,9 @@ class _Trainer:
         torch.manual_seed(t.seed)
         model = self.stage.build_model(cfg)
         if self.inputs.get("init") and not self.resume:  # fine-tuning: weights only, a fresh optimiser and schedule
-            load_model_state(model, read_checkpoint(self.inputs["init"], map_location="cpu")["model"],
-                             source=str(self.inputs["init"]))
+            init = read_checkpoint(self.inputs["init"], map_location="cpu")
+            expect_stage(init, self.inputs["init"], self.stage.name, "--init")
+            load_model_state(model, init["model"], source=str(self.inputs["init"]))
         if self.stage.training_set is not None:  # stage 2: samples and frozen stage-1 weights from its cache
             self.train_set = self.stage.training_set(cfg, self.ds, self.train_ids, model, self.inputs)
         self.model = D.wrap_model(model, ctx, t.sync_bn)

@@ -107,9 +107,11 @@ def make_synthetic_set(root: str | Path, num_frames: int, seed: int) -> tuple[Pa
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--frames", type=int, default=1000, help="frames in the synthetic set (default 1000)")
+    from m3det.cli import positive_int
+
+    parser.add_argument("--frames", type=positive_int, default=1000, help="frames in the synthetic set (default 1000)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic set")
-    parser.add_argument("--repeat", type=int, default=3, help="timed runs of each evaluator; the best counts")
+    parser.add_argument("--repeat", type=positive_int, default=3, help="timed runs of each evaluator; the best counts")
 
 
 def _best_time(fn, repeat: int) -> tuple[float, object]:

@@ -272,7 +272,7 @@ def format_coasting(c: CoastingCounts) -> str:
 
 # ------------------------------------------------------------------------------------------------ command
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3det.cli import add_config_arguments
+    from m3det.cli import add_config_arguments, probability
 
     add_config_arguments(parser, default="synthetic")
     parser.add_argument("--data", required=True, metavar="DIR", help="dataset root (its labels and clips)")
@@ -280,7 +280,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--det", required=True, action="append", metavar="[NAME=]DIR",
                         help="detection folder; the first is the base set (stage 1), the others are compared "
                              "with it (repeatable)")
-    parser.add_argument("--score", type=float, default=None,
+    parser.add_argument("--score", type=probability, default=None,
                         help="lowest score of a detection that counts (default: model.head.score_threshold)")
     parser.add_argument("--window", type=int, default=None,
                         help="previous frames a miss may be found in (default: model.stage2.num_frames - 1)")

@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from m3det.cli import add_config_arguments, load_config
+from m3det.cli import (OrderedPair, add_config_arguments, load_config, non_negative_float, positive_float,
+                       probability)
 from m3det.errors import DataError
 
 HELP = "tracker on noisy ground-truth detections: MOTA / IDF1 per class in the three world frames"
@@ -29,15 +30,17 @@ WORLD_FRAMES = ("pose", "radar_ego_motion", "sensor")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, metavar="DIR", help="dataset whose labels carry track ids")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds of the detection noise (one run each)")
-    parser.add_argument("--pos-sigma", type=float, default=0.2, help="centre noise std (m)")
-    parser.add_argument("--yaw-sigma", type=float, default=0.1, help="yaw noise std (rad)")
-    parser.add_argument("--drop", type=float, default=0.2, help="fraction of objects not detected")
-    parser.add_argument("--fp-rate", type=float, default=0.1, help="false positives per object")
-    parser.add_argument("--tp-score", type=float, nargs=2, default=(0.5, 1.0), metavar=("LO", "HI"))
-    parser.add_argument("--fp-score", type=float, nargs=2, default=(0.05, 0.3), metavar=("LO", "HI"))
-    parser.add_argument("--min-track-score", type=float, default=0.4,
+    parser.add_argument("--pos-sigma", type=non_negative_float, default=0.2, help="centre noise std (m)")
+    parser.add_argument("--yaw-sigma", type=non_negative_float, default=0.1, help="yaw noise std (rad)")
+    parser.add_argument("--drop", type=probability, default=0.2, help="fraction of objects not detected")
+    parser.add_argument("--fp-rate", type=non_negative_float, default=0.1, help="false positives per object")
+    parser.add_argument("--tp-score", type=probability, nargs=2, action=OrderedPair, default=(0.5, 1.0),
+                        metavar=("LO", "HI"))
+    parser.add_argument("--fp-score", type=probability, nargs=2, action=OrderedPair, default=(0.05, 0.3),
+                        metavar=("LO", "HI"))
+    parser.add_argument("--min-track-score", type=probability, default=0.4,
                         help="score only tracks whose mean matched-detection score is at least this")
-    parser.add_argument("--max-distance", type=float, default=1.0, help="BEV centre match distance (m)")
+    parser.add_argument("--max-distance", type=positive_float, default=1.0, help="BEV centre match distance (m)")
     parser.add_argument("--world-frames", nargs="+", choices=WORLD_FRAMES, default=list(WORLD_FRAMES))
     add_config_arguments(parser)
 

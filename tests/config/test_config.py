@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import yaml
 
@@ -77,6 +79,75 @@ def test_base_one_level(tmp_path):
     (tmp_path / "b.yaml").write_text("base: a.yaml\n")
     with pytest.raises(ConfigError, match="one level deep"):
         config.load(tmp_path / "b.yaml")
+
+
+def test_a_copied_preset_finds_its_base_from_any_folder(tmp_path, monkeypatch):
+    # `base: vod.yaml` of a preset copied elsewhere: not beside the copy, so the packaged preset
+    (tmp_path / "cfgs").mkdir()
+    copy = tmp_path / "cfgs" / "mytiny.yaml"
+    copy.write_text((config.PRESETS_DIR / "tiny.yaml").read_text())
+    want = config.dump(config.load("tiny"))
+    monkeypatch.chdir(tmp_path)
+    assert config.dump(config.load("cfgs/mytiny.yaml")) == want
+    monkeypatch.chdir(copy.parent)
+    assert config.dump(config.load("mytiny.yaml")) == want
+    assert config.dump(config.load(copy)) == want
+
+
+def test_base_may_name_a_preset(tmp_path):
+    (tmp_path / "a.yaml").write_text("base: vod\nname: a\n")
+    cfg = config.load(tmp_path / "a.yaml")
+    assert cfg.name == "a" and cfg.bev_grid_size() == config.load("vod").bev_grid_size()
+    # synthetic is found, but has a base of its own: the one-level rule names the file that asked for it
+    (tmp_path / "s.yaml").write_text("base: synthetic\n")
+    with pytest.raises(ConfigError, match=r"s\.yaml: base: synthetic \(.*synthetic\.yaml\) has a base: of its own"):
+        config.load(tmp_path / "s.yaml")
+
+
+@pytest.mark.parametrize("value, problem", [
+    ("5", "base: expected a preset name or a YAML file path, got 5"),
+    ("[a]", "base: expected a preset name or a YAML file path, got ['a']"),
+    ("''", "base: expected a preset name or a YAML file path, got ''"),
+    ("nope.yaml", "base: 'nope.yaml' is neither a preset nor a file beside c.yaml"),
+])
+def test_a_bad_base_is_a_config_error_naming_the_file(tmp_path, value, problem):
+    path = tmp_path / "c.yaml"
+    path.write_text(f"base: {value}\nname: c\n")
+    with pytest.raises(ConfigError) as err:
+        config.load(path)
+    assert str(err.value) == f"{path}: {problem}"
+
+
+def test_set_errors_name_the_override_that_caused_them(tmp_path):
+    with pytest.raises(ConfigError) as err:
+        config.load("vod", ["training.epochs=3", "training.lr=abc"])
+    assert str(err.value).startswith("--set training.lr=abc: training.lr: Input should be a valid number")
+    with pytest.raises(ConfigError) as err:  # a section's own check, under the override's key
+        config.load("vod", ["model.head.anchors.0.matched_iou=0.1"])
+    assert str(err.value).startswith("--set model.head.anchors.0.matched_iou=0.1: model.head.anchors.0: ")
+    with pytest.raises(ConfigError) as err:  # a cross-section check: the file alone validates, so the overrides
+        config.load("vod", ["data.classes=[Car]"])
+    assert str(err.value).startswith("--set data.classes=[Car]: <root>: ")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("base: vod\ntraining: {lr: abc}\n")
+    with pytest.raises(ConfigError) as err:  # the file's own mistake, with an unrelated override
+        config.load(bad, ["training.epochs=3"])
+    assert str(err.value).startswith(f"{bad}: training.lr: ")
+
+
+@pytest.mark.parametrize("override", ["training.lr=inf", "training.lr=.nan", "training.lr=-.inf",
+                                      "data.point_cloud_range=[0, -25.6, -3, .inf, 25.6, 2]",
+                                      "model.head.loss_weights.loc=nan"])
+def test_non_finite_numbers_are_rejected(override):
+    with pytest.raises(ConfigError, match=f"--set {re.escape(override)}: .*Input should be a finite number"):
+        config.load("vod", [override])
+
+
+def test_non_finite_numbers_in_a_file_are_rejected(tmp_path):
+    path = tmp_path / "inf.yaml"
+    path.write_text("base: vod\ntraining: {lr: .inf}\n")
+    with pytest.raises(ConfigError, match=f"{re.escape(str(path))}: training.lr: Input should be a finite number"):
+        config.load(path)
 
 
 def test_synthetic_inherits_vod_and_overrides():

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -131,17 +132,50 @@ def test_strict_load_of_a_fitting_state_is_exact():
         assert torch.equal(dst.state_dict()[k], v)
 
 
-@pytest.mark.parametrize("content", [b"", b"not a torch file at all", None])
-def test_unreadable_files_are_checkpoint_errors(tmp_path, content):
+def test_a_truncated_checkpoint_is_a_checkpoint_error(tmp_path):
     path = tmp_path / "x.pt"
-    if content is None:  # a real checkpoint cut in half
-        save_checkpoint(path, {"model": {"w": torch.zeros(1000)}})
-        data = path.read_bytes()
-        path.write_bytes(data[: len(data) // 2])
-    else:
-        path.write_bytes(content)
+    save_checkpoint(path, {"model": {"w": torch.zeros(1000)}})
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
     with pytest.raises(CheckpointError, match="not a readable checkpoint"):
         read_checkpoint(path)
+
+
+def _torchscript(path):
+    with warnings.catch_warnings():  # torch.jit is deprecated, but m3det export still writes it
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.jit.save(torch.jit.trace(nn.Linear(2, 2), torch.zeros(1, 2)), str(path))
+
+
+@pytest.mark.parametrize("content, looks", [
+    (b"", "an empty file"),
+    (b"hash: abc\n", "a text file beginning 'hash: abc'"),
+    (b"version https://git-lfs.github.com/spec/v1\noid sha256:4d7a2146\nsize 6368111\n",
+     "a Git LFS pointer (git lfs pull fetches the file itself)"),
+    (b"\n<!DOCTYPE html>\n<html><body>Sign in</body></html>\n", "an HTML page (a web page saved in place of the file)"),
+    (_torchscript, "a TorchScript export (m3det export); pass the checkpoint it was made from"),
+], ids=["empty", "text", "lfs", "html", "torchscript"])
+def test_files_that_are_no_checkpoint_say_what_they_look_like(tmp_path, content, looks):
+    path = tmp_path / "x.pt"
+    content(path) if callable(content) else path.write_bytes(content)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning beside the one-line error either
+        with pytest.raises(CheckpointError) as err:
+            read_checkpoint(path)
+    assert str(err.value) == f"{path}: not an m3det checkpoint: it looks like {looks}"
+
+
+@pytest.mark.parametrize("content, problem", [
+    (b"\x80\x02h\x05.", "corrupt pickle data: KeyError 5"),  # a memo look-up of garbage
+    (b"\x80\x02a.", "corrupt pickle data: IndexError pop from empty list"),
+    (b"\x80\x020.", "Unsupported operand 48"),
+], ids=["KeyError", "IndexError", "opcode"])
+def test_garbage_pickles_are_one_line_errors_without_torchs_advice(tmp_path, content, problem):
+    path = tmp_path / "x.pt"
+    path.write_bytes(content)
+    with pytest.raises(CheckpointError) as err:
+        read_checkpoint(path)
+    assert str(err.value) == f"{path}: not a readable checkpoint ({problem})"
 
 
 def test_foreign_and_missing_files_are_checkpoint_errors(tmp_path):
@@ -162,3 +196,52 @@ def test_rng_states_round_trip_through_a_checkpoint(tmp_path):
     restore_rng(read_checkpoint(tmp_path / "r.pt")["rng"])
     second = (random.random(), np.random.rand(3).tolist(), torch.rand(3).tolist())
     assert first == second
+
+
+# ------------------------------------------------------------------------------------- through the commands
+def _cli_error(argv, capsys) -> str:
+    from m3det.cli import main
+
+    assert main([*argv, "--no-progress"] if argv[0] in ("eval", "train", "ablate") else argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1, err
+    return err.strip()
+
+
+def test_a_text_file_as_a_checkpoint_is_one_line_in_every_command(tmp_path, tiny_data, capsys):
+    text = tmp_path / "h.pt"
+    text.write_text("hash: abc\n")
+    looks = "not an m3det checkpoint: it looks like a text file beginning 'hash: abc'"
+    assert _cli_error(["eval", "--data", str(tiny_data), "--checkpoint", str(text)], capsys).endswith(looks)
+    assert _cli_error(["train", "--config", "tiny", "--data", str(tiny_data), "--out", str(tmp_path / "run"),
+                       "--init", str(text)], capsys).endswith(looks)
+    assert _cli_error(["ablate", "--table", "components", "--data", str(tiny_data), "--out", str(tmp_path / "abl"),
+                       "--stage1", str(text)], capsys).endswith(looks)
+
+
+@pytest.fixture
+def stage_checkpoints(tmp_path):
+    """A stage-1 and a stage-2 checkpoint (no weights: the stage check comes before any model is built)."""
+    from m3det import config
+
+    text = config.dump(config.load("tiny"))
+    return tuple(save_checkpoint(tmp_path / f"{s}.pt", {"stage": s, "model": {}, "config": text})
+                 for s in ("stage1", "stage2"))
+
+
+def test_a_checkpoint_of_the_other_stage_is_named_by_its_option(tmp_path, tiny_data, stage_checkpoints, capsys):
+    s1, s2 = stage_checkpoints
+    needs2 = "this is a stage1 checkpoint; pass a stage2 one"
+    needs1 = "this is a stage2 checkpoint; pass a stage1 one"
+    for argv in (["bench", "speed", "--checkpoint", str(s1), "--frames", "1"],
+                 ["bench", "soak", "--checkpoint", str(s1), "--frames", "1"]):
+        assert _cli_error(argv, capsys) == f"m3det bench: error: --checkpoint {s1}: {needs2}"
+    assert _cli_error(["ablate", "--table", "components", "--data", str(tiny_data), "--out", str(tmp_path / "abl"),
+                       "--stage1", str(s2)], capsys) == f"m3det ablate: error: --stage1 {s2}: {needs1}"
+    assert _cli_error(["train", "--config", "tiny", "--data", str(tiny_data), "--out", str(tmp_path / "run"),
+                       "--init", str(s2)], capsys) == f"m3det train: error: --init {s2.resolve()}: {needs1}"
+    for argv in (["cache", "--checkpoint", str(s2), "--data", str(tiny_data), "--out", str(tmp_path / "c")],
+                 ["bench", "cache", "--checkpoint", str(s2)],
+                 ["infer", "--stage", "stage1", "--checkpoint", str(s2), "--data", str(tiny_data), "--clip", "x",
+                  "--out", str(tmp_path / "i")]):
+        assert _cli_error(argv, capsys).endswith(f": error: --checkpoint {s2}: {needs1}")

@@ -211,8 +211,7 @@ def test_a_mismatch_fails_the_check(tmp_path, capsys, monkeypatch):
     (["--stage", "stage2", "--format", "torchscript", "--data", "."], "--data: real frames are used for stage 1"),
     (["--stage", "stage1", "--format", "torchscript", "--set", "data.image_size=null"],
      "data.image_size: must be set to export"),
-    (["--stage", "stage1", "--format", "torchscript", "--tolerance", "0"], "--tolerance must be positive"),
-], ids=["radar_only", "data_for_stage2", "no_image_size", "bad_tolerance"])
+], ids=["radar_only", "data_for_stage2", "no_image_size"])
 def test_what_cannot_be_exported_is_one_line(tmp_path, capsys, argv, problem):
     code = main(["export", "--config", "tiny", "--out", str(tmp_path / "x"), *argv])
     err = capsys.readouterr().err
@@ -227,7 +226,8 @@ def test_checkpoint_of_another_stage_is_one_line(models, tmp_path, capsys):
     code = main(["export", "--checkpoint", str(ckpt), "--stage", "stage2", "--format", "torchscript",
                  "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err
-    assert code == 2 and err.splitlines() == [f"m3det export: error: {ckpt}: a stage1 checkpoint, but --stage stage2"]
+    assert code == 2 and err.splitlines() == [
+        f"m3det export: error: --checkpoint {ckpt}: this is a stage1 checkpoint; pass a stage2 one"]
 
 
 def test_missing_onnx_is_one_line(tmp_path, capsys, monkeypatch):
