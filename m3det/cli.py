@@ -1,8 +1,10 @@
 """The ``m3det`` command.
 
 Each subcommand is a module in :mod:`m3det.commands` exposing ``HELP``, ``add_arguments(parser)`` and
-``run(args) -> int``; it only parses arguments and calls into ``data/``, ``engine/`` or ``evaluation/``.
-A user's mistake (:class:`~m3det.errors.M3DetError`) is printed as one line and exits with code 2.
+``run(args) -> int``; it only parses arguments and calls into ``data/``, ``engine/`` or ``evaluation/``. A module's
+``OUTPUTS`` (``{option: "file" | "folder"}``) names the paths it writes: they are checked before it runs
+(:func:`check_outputs`). A user's mistake (:class:`~m3det.errors.M3DetError`) is printed as one line and exits with
+code 2.
 """
 
 from __future__ import annotations
@@ -47,6 +49,39 @@ def load_config(args: argparse.Namespace, default: str = "synthetic"):
     return config.load(getattr(args, "config", None) or default, getattr(args, "overrides", None))
 
 
+def record_outputs(parser: argparse.ArgumentParser, outputs: dict[str, str]) -> None:
+    """Record on ``parser`` the output options of its command (``{option: "file" | "folder"}``) and the names of its
+    options, for :func:`check_outputs`. Call it after the command's arguments are added."""
+    parser.set_defaults(_outputs=dict(outputs),
+                        _flags={a.dest: a.option_strings[0] for a in parser._actions if a.option_strings})
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Before any work: each output path given is of the kind the command writes there (a file or a folder), and no
+    output file is a file another option reads (``export --out`` naming its ``--checkpoint``).
+
+    Raises:
+        OutputError: naming the option, the path and what was expected.
+    """
+    from m3det.io import check_output_path, refuse_input
+
+    outputs, flags = getattr(args, "_outputs", {}), getattr(args, "_flags", {})
+    inputs = []
+    for dest, value in vars(args).items():
+        if dest.startswith("_") or flags.get(dest) in outputs:
+            continue
+        for v in value if isinstance(value, list) else [value]:
+            if isinstance(v, str) and v and os.path.isfile(v):  # only an existing file can be overwritten
+                inputs.append((flags.get(dest, dest), v))
+    for option, kind in outputs.items():
+        value = getattr(args, next((d for d, o in flags.items() if o == option), ""), None)
+        if value is None:
+            continue
+        check_output_path(option, value, kind)
+        if kind == "file":
+            refuse_input(option, value, inputs)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="m3det", description="m3det: multi-frame camera + 4D radar 3D object detection (M3Detection)")
     from m3det import __version__
@@ -63,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
+        record_outputs(p, getattr(mod, "OUTPUTS", {}))
     return parser
 
 
@@ -73,6 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        check_outputs(args)
         code = int(args._run(args) or 0)
     except M3DetError as exc:
         print(f"m3det {args.command}: error: {exc}", file=sys.stderr)

@@ -43,3 +43,8 @@ def _data_error(path: str | None, problem: str, line: int | None) -> DataError:
 
 class CheckpointError(M3DetError):
     """A checkpoint does not fit the model (missing, unexpected or mis-shaped keys) or cannot be read."""
+
+
+class OutputError(M3DetError):
+    """An output path cannot be written as asked: a folder where a file is expected (or the reverse), an input
+    file or folder it would overwrite, or a folder holding files m3det did not write."""

@@ -1,6 +1,8 @@
 """Atomic file writes: write to a temporary file in the same folder, fsync, then rename over the target.
 
-A crash or a kill during a write never leaves a half-written file where a good one was.
+A crash or a kill during a write never leaves a half-written file where a good one was. :func:`check_output_path`
+tells, before any work, whether a path can be written as a file (or a folder); the writers raise
+:class:`~m3det.errors.OutputError` (one line) where it cannot.
 """
 
 from __future__ import annotations
@@ -10,9 +12,55 @@ import os
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO, Any, Iterator
+from typing import IO, Any, Iterable, Iterator
 
-__all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text", "atomic_write_json"]
+from m3det.errors import OutputError
+
+__all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "check_output_path",
+           "same_path", "refuse_input"]
+
+
+def _output_problem(path: Path, kind: str) -> str | None:
+    """Why ``path`` cannot be written as a ``kind`` ("file" or "folder"), or None."""
+    if path.exists() or path.is_symlink():
+        if kind == "file" and path.is_dir():
+            return "is a folder"
+        if kind == "folder" and not path.is_dir():
+            return "is a file"
+        return None
+    for parent in path.parents:  # the first existing ancestor must be a folder to create the path in
+        if parent.exists():
+            return None if parent.is_dir() else f"{parent} is a file, not a folder"
+    return None
+
+
+def check_output_path(option: str, path: str | Path, kind: str) -> Path:
+    """``path`` as a Path; OutputError naming ``option`` when it cannot be written as a ``kind`` ("file"/"folder")."""
+    path = Path(path)
+    problem = _output_problem(path, kind)
+    if problem:
+        where = f"{option} {path}" if option else str(path)
+        raise OutputError(f"{where}: {problem}; expected a {kind} path")
+    return path
+
+
+def same_path(a: str | Path, b: str | Path) -> bool:
+    """Whether ``a`` and ``b`` name the same file or folder (symbolic links and hard links included)."""
+    a, b = Path(a), Path(b)
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def refuse_input(option: str, path: str | Path, inputs: Iterable[tuple[str, str | Path]]) -> None:
+    """OutputError when the output ``path`` of ``option`` is one of ``inputs`` (``(its option, path)`` pairs):
+    writing it would replace what is being read."""
+    for name, src in inputs:
+        if same_path(path, src):
+            raise OutputError(f"{option} {path}: the same path as {name} {src}; it would overwrite the input")
 
 
 @contextmanager
@@ -20,9 +68,12 @@ def atomic_open(path: str | Path, mode: str = "w") -> Iterator[IO[Any]]:
     """Open a temporary file beside ``path``; on success it is fsynced and renamed to ``path``."""
     if mode not in ("w", "wb"):
         raise ValueError("atomic_open supports modes 'w' and 'wb'")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    path = check_output_path("", path, "file")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write ({exc.strerror or exc})") from None
     try:
         # mkstemp creates 0600 files; give the result the permissions a plain open() would (0666 & ~umask).
         os.fchmod(fd, 0o666 & ~_umask())
@@ -30,7 +81,10 @@ def atomic_open(path: str | Path, mode: str = "w") -> Iterator[IO[Any]]:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError as exc:  # e.g. a folder made at ``path`` while the file was written
+            raise OutputError(f"{path}: cannot write ({exc.strerror or exc}); expected a file path") from None
     except BaseException:
         try:
             os.unlink(tmp)

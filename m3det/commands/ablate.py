@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 
 HELP = "train and evaluate the variants of an ablation table (paper Tables VI-IX, or the stage-2 controls)"
+OUTPUTS = {"--out": "folder", "--markdown": "file"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

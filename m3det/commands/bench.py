@@ -1,7 +1,8 @@
 """``m3det bench <name>``: measurements (speed, memory, accuracy, sizes). Figures go in docs/BENCHMARKS.md.
 
 Each benchmark is a module exposing ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``; this command
-only dispatches. Every benchmark prints a table and, with ``--json FILE``, writes its figures.
+only dispatches. Every benchmark prints a table and, with ``--json FILE``, writes its figures; a module's ``OUTPUTS``
+names its other output paths (:func:`m3det.cli.check_outputs`).
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from m3det.cli import add_config_arguments
+from m3det.cli import add_config_arguments, record_outputs
 
 HELP = "run a benchmark (eval, params, speed, cache, accuracy, tracker, soak, misses) and print its figures"
 
@@ -41,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         if not any(a.dest == "config" for a in p._actions):
             add_config_arguments(p)  # every subcommand takes --config/--set, even where a bench ignores them
         p.set_defaults(_bench_run=mod.run)
+        record_outputs(p, {"--json": "file", **getattr(mod, "OUTPUTS", {})})
 
 
 def run(args: argparse.Namespace) -> int:

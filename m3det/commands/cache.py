@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 
 HELP = "run stage 1 and the tracker once over a split and store what stage-2 training reads (the stage-2 cache)"
+OUTPUTS = {"--out": "folder"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

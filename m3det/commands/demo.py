@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 
 HELP = "run the whole method end to end on synthetic data (generate, train both stages, evaluate, stream, report)"
+OUTPUTS = {"--out": "folder"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

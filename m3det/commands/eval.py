@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 HELP = "run a checkpoint over a split, write KITTI detection files and score them (as m3det score does)"
+OUTPUTS = {"--out": "folder", "--json": "file"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -12,7 +13,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     add_model_arguments(parser)
     parser.add_argument("--split", default=None, help="ImageSets split to evaluate (default: training.val_split)")
-    parser.add_argument("--out", metavar="DIR", help="folder for the detection files (default: a temporary one)")
+    parser.add_argument("--out", metavar="DIR",
+                        help="folder for the detection files (default: a temporary one); a new or empty folder, or "
+                             "one m3det wrote detections to before (its files are replaced)")
     parser.add_argument("--json", metavar="FILE", help="also write the result as JSON")
 
 
@@ -21,11 +24,14 @@ def run(args: argparse.Namespace) -> int:
 
     from m3det.commands._model_args import setup_model
     from m3det.engine.evaluate import evaluate_split
+    from m3det.evaluation.det_folder import check_detection_folder
     from m3det.io import atomic_write_json
 
     cfg, ds, restored, device = setup_model(args)
     split = args.split or cfg.training.val_split
     frame_ids = ds.frame_ids(split)
+    if args.out:
+        check_detection_folder(args.out, ds.source_folders(), "--out")
     with tempfile.TemporaryDirectory(prefix="m3det-eval-") as tmp:
         out = args.out or tmp
         report = evaluate_split(restored.model, ds, frame_ids, cfg, device, out, restored.stage.predict,

@@ -8,6 +8,7 @@ import sys
 from m3det.engine.export import DEFAULT_TOLERANCE, FORMATS, NOT_EXPORTED, STAGES
 
 HELP = "export the stage-1 or stage-2 network to ONNX or TorchScript, checked against the PyTorch model"
+OUTPUTS = {"--out": "file"}
 
 EPILOG = """\
 Exported (one graph per stage, every layer with learned weights):
@@ -54,14 +55,21 @@ def _real_batches(cfg, root: str):
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from m3det.cli import load_config
     from m3det.engine.export import export_stage
     from m3det.engine.restore import checkpoint_config
     from m3det.errors import ConfigError
-    from m3det.io import atomic_write_json
+    from m3det.io import atomic_write_json, check_output_path, refuse_input
 
     if args.tolerance <= 0:
         raise ConfigError("--tolerance must be positive")
+    out = Path(args.out)
+    manifest = out.with_name(out.name + ".json")  # the check's figures, written beside the file
+    check_output_path("--out", manifest, "file")
+    refuse_input("--out", manifest, [(k, v) for k, v in (("--checkpoint", args.checkpoint), ("--config", args.config))
+                                     if v])
     if args.config:
         cfg = load_config(args)
     elif args.checkpoint:
@@ -76,7 +84,6 @@ def run(args: argparse.Namespace) -> int:
         batches = _real_batches(cfg, args.data)
     report = export_stage(cfg, args.stage, args.fmt, args.out, checkpoint=args.checkpoint, batches=batches,
                           tolerance=args.tolerance)
-    manifest = report.path.with_name(report.path.name + ".json")
     atomic_write_json(manifest, report.as_dict())
 
     def shapes(d: dict) -> str:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 
 HELP = "detect every frame of a clip: KITTI detection files plus BEV and image overlay PNGs"
+OUTPUTS = {"--out": "folder"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,14 +24,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from m3det.commands._model_args import setup_model
     from m3det.engine.infer import infer_clip
-
     from m3det.errors import ConfigError
+    from m3det.evaluation.det_folder import check_detection_folder
 
     cfg, ds, restored, device = setup_model(args, load_images=True)
     if args.stage and args.stage != restored.stage.name:
         raise ConfigError(f"--stage {args.stage}: {args.checkpoint} is a {restored.stage.name} checkpoint")
+    check_detection_folder(Path(args.out) / "detections", ds.source_folders(), "--out")
     report = infer_clip(restored.model, ds, args.clip, cfg, device, args.out, restored.stage.predict,
                         progress=not args.no_progress)
     print(f"clip {report.clip}: {report.frames} frames, {report.detections} detections in {report.seconds:.1f} s "

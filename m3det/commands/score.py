@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 HELP = "score KITTI detection files against ground-truth labels with the VoD or TJ4DRadSet protocol"
+OUTPUTS = {"--json": "file"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

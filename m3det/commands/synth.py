@@ -16,20 +16,25 @@ import sys
 from m3det.errors import ConfigError
 
 HELP = "generate synthetic camera + 4D radar sequences (VoD or TJ4DRadSet layout), or report a dataset's realism figures"
+OUTPUTS = {"--out": "folder", "--json": "file"}
 
 DEFAULT_WORKERS = min(2, os.cpu_count() or 1)
 REPORT_CLASSES = ("Car", "Pedestrian", "Cyclist", "Truck", "truck")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", metavar="DIR", help="folder to write the dataset to")
+    parser.add_argument("--out", metavar="DIR", help="folder to write the dataset to (not with --report)")
     parser.add_argument("--report", metavar="ROOT", nargs="+",
-                        help="instead of generating: print the realism and temporal statistics of these roots")
-    parser.add_argument("--json", metavar="FILE", help="with --report: also write the figures as JSON")
+                        help="instead of generating: print the realism and temporal statistics of these roots "
+                             "(writes no dataset: --out and --overwrite are refused with it)")
+    parser.add_argument("--json", metavar="FILE", help="with --report: also write the figures as JSON (refused "
+                                                       "without --report)")
     parser.add_argument("--workers", type=int, default=DEFAULT_WORKERS,
                         help=f"processes generating clips in parallel; the output does not depend on it "
                              f"(default: {DEFAULT_WORKERS})")
-    parser.add_argument("--overwrite", action="store_true", help="replace DIR if it holds a generated dataset")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace DIR if it holds a dataset m3det synth generated and nothing else (a folder "
+                             "holding any other file is refused, and nothing in it is removed)")
     parser.add_argument("--quiet", action="store_true", help="no progress output")
     parser.add_argument("--config", metavar="FILE", help="YAML mapping of synth knobs (e.g. {dropout: 0.2})")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -44,7 +49,13 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)  # knob mistakes are reported first
     if args.report:
+        # options a report does not use are refused, not ignored: a user passing them expects them to act
+        for given, option in ((args.out, "--out DIR"), (args.overwrite, "--overwrite")):
+            if given:
+                raise ConfigError(f"--report writes no dataset; drop {option} (--json FILE saves the figures)")
         return _report(args)
+    if args.json:
+        raise ConfigError("--json FILE writes the figures of --report ROOT; pass --report ROOT or drop --json")
     if not args.out:
         raise ConfigError("m3det synth: --out DIR is required (or --report ROOT)")
     if args.workers < 1:

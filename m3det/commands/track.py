@@ -12,6 +12,7 @@ from m3det.errors import ConfigError, DataError
 
 HELP = ("track KITTI detection files clip by clip (Immortal-style 3D Kalman tracker); with --gt, score the "
         "tracks (MOTA, IDF1, id switches per class; --amota adds AMOTA)")
+OUTPUTS = {"--json": "file", "--plot": "file", "--continuation": "folder"}
 
 METRIC_KEYS = ("MOTA", "IDF1", "id_switches")
 
@@ -38,7 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="accept detection lines without a score (score 1), e.g. ground truth as detections")
     parser.add_argument("--plot", metavar="PNG", help="draw the trajectories in the world frame (BEV) to this file")
     parser.add_argument("--continuation", metavar="DIR",
-                        help="write to DIR each frame's detections plus the coasting tracks that track continuation "
+                        help="write to DIR (a new or empty folder, or one m3det wrote detections to) each frame's "
+                             "detections plus the coasting tracks that track continuation "
                              "outputs (turned on here; the rest of tracking.continuation applies; down to "
                              "model.head.score_threshold, through the protocol's output filter): the tracker-only "
                              "baseline of the stream's continuation, for any detector's files")
@@ -75,6 +77,11 @@ def run(args: argparse.Namespace) -> int:
     if args.continuation and Path(args.continuation).resolve() == Path(args.det).resolve():
         raise ConfigError(f"--continuation {args.continuation}: the folder of --det; it would overwrite the input")
     ds = open_dataset(args.data, cfg, dataset=kind, load_images=False)
+    inputs = [*ds.source_folders(), *(p for p in (args.gt, args.det) if p)]  # never written to
+    if args.continuation:
+        from m3det.evaluation.det_folder import check_detection_folder
+
+        check_detection_folder(args.continuation, inputs, "--continuation")
     frame_ids = [f for c in ds.clips() for f in c.frame_ids]
     detections = read_detections(args.det, ds, frame_ids, cfg, unscored_ok=args.unscored_ok)
     world_frame = args.world_frame or cfg.tracking.world_frame
@@ -97,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     if args.continuation:
         from m3det.tracking.offline import write_continued_detections
 
-        added = write_continued_detections(ds, frames, detections, cfg, args.continuation)
+        added = write_continued_detections(ds, frames, detections, cfg, args.continuation, inputs)
         rescored = ", rescored" if cfg.tracking.rescoring.enabled else ""
         print(f"wrote {len(frames)} detection files with {added} continued tracks{rescored} to {args.continuation}")
     if args.plot:

@@ -98,6 +98,7 @@ class KittiLayoutDataset(ABC):
         suffixes = {"velodyne": (".bin",), "calib": (".txt",), "image_2": IMAGE_SUFFIXES,
                     "label_2": (".txt",), "pose": (".json",)}
         self._files = {sub: scan_folders(dirs, suffixes[sub]) for sub, dirs in folders.items()}
+        self._folders = [d for dirs in folders.values() for d in dirs]
         if not self._files["velodyne"]:
             raise DataError(folders["velodyne"][0], "no radar .bin files (expected velodyne/<id>.bin)")
         for fid, path in self._files["velodyne"].items():
@@ -156,6 +157,10 @@ class KittiLayoutDataset(ABC):
                 raise DataError(path, f"split {split!r} lists frame {fid}, which is not in the dataset", line=lineno)
             ids.append(fid)
         return ids
+
+    def source_folders(self) -> list[Path]:
+        """Every folder the reader looks in for frame files and splits: no output may go there."""
+        return [*self._folders, *self._imagesets_folders()]
 
     def __len__(self) -> int:
         return len(self._ids)

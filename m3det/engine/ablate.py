@@ -223,7 +223,7 @@ def _score_stage1_tracked(name: str, cfg: Config, ds, val_ids: list[str], out: P
     gt = _val_labels(cfg, ds, val_ids)
     dets = read_detections(out / "stage1_val_detections", ds, sorted(gt), cfg)
     folder = tracked_detections_dir(out, name)
-    write_continued_detections(ds, run_tracker(ds, dets, cfg), dets, cfg, folder)
+    write_continued_detections(ds, run_tracker(ds, dets, cfg), dets, cfg, folder, owned=True)
     return _figures(cfg, gt, read_label_folder(folder, sorted(gt), require_score=True))
 
 
@@ -334,7 +334,7 @@ def _evaluate_checkpoint(cfg: Config, checkpoint: Path, ds, val_ids: list[str], 
     try:
         restored = restore_model(cfg, checkpoint, ctx.device)
         report = evaluate_split(restored.model, ds, val_ids, cfg, ctx.device, det_dir, restored.stage.predict,
-                                progress=progress, desc=desc)
+                                progress=progress, desc=desc, owned=True)  # a folder of the ablation's own layout
     finally:
         shutdown(ctx)
     figs = figures_from_score(report.score.result, cfg.evaluation.protocol)

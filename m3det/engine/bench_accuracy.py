@@ -441,6 +441,9 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
 
 
 # ------------------------------------------------------------------------------------------------ command
+OUTPUTS = {"--out": "folder"}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/bench_accuracy", metavar="DIR",
                         help="folder of the data, runs and tables (an interrupted benchmark continues there)")

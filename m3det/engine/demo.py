@@ -13,7 +13,8 @@ Layout of ``OUT``::
     OUT/report.md  OUT/report.json  OUT/figures/*.png
 
 A demo folder is redone from scratch on every run (its four step folders are replaced), so a re-run with the
-same seed gives the same numbers (CPU, one torch thread).
+same seed gives the same numbers (CPU, one torch thread). ``OUT/.m3det-demo`` marks a demo folder: a folder that
+holds one of the step folders without it (someone's own ``data/``) is refused, and nothing in it is removed.
 """
 
 from __future__ import annotations
@@ -33,13 +34,16 @@ from tqdm import tqdm
 
 from m3det import config as config_mod
 from m3det.config import Config
-from m3det.errors import ConfigError
+from m3det.errors import ConfigError, OutputError
+from m3det.io import atomic_write_text
 
 __all__ = ["DemoConfig", "load_demo_config", "StreamedFrame", "StageScores", "DemoResult", "run_demo",
            "score_run", "stream_clip", "DEMO_CONFIG"]
 
 DEMO_CONFIG = config_mod.PRESETS_DIR / "demo.yaml"
 STEP_DIRS = ("data", "stage1", "cache", "stage2")
+DEMO_MARKER = ".m3det-demo"
+"""Written into OUT by the demo: the step folders are replaced on a rerun only where it is there."""
 
 
 class _Strict(BaseModel):
@@ -177,6 +181,17 @@ def _log(msg: str) -> None:
     print(f"[demo] {msg}", file=sys.stderr, flush=True)
 
 
+def _is_demo_folder(out: Path) -> bool:
+    """``out`` is marked as a demo's, or holds the report of a demo from before the marker."""
+    if (out / DEMO_MARKER).is_file():
+        return True
+    report = out / "report.md"
+    try:
+        return report.is_file() and report.read_text(errors="replace").startswith("# m3det demo")
+    except OSError:
+        return False
+
+
 def run_demo(demo: DemoConfig, out: str | Path, seed: int | None = None, progress: bool = True,
              device: str = "cpu") -> DemoResult:
     """Run every step into ``out`` (module docstring) and write the report."""
@@ -194,10 +209,14 @@ def run_demo(demo: DemoConfig, out: str | Path, seed: int | None = None, progres
 
     seed = int(demo.synth.get("seed", 0) if seed is None else seed)
     out = Path(out)
+    present = [name for name in STEP_DIRS if (out / name).exists()]
+    if present and not _is_demo_folder(out):  # e.g. the user's own data/: never deleted
+        raise OutputError(f"{out}: holds {present[0]}/ but is not a demo folder (no {DEMO_MARKER}); a demo replaces "
+                          f"its {', '.join(STEP_DIRS)} folders: choose a new or empty folder")
     out.mkdir(parents=True, exist_ok=True)
-    for name in STEP_DIRS:
-        if (out / name).exists():
-            shutil.rmtree(out / name)
+    atomic_write_text(out / DEMO_MARKER, f"m3det demo folder: a rerun replaces {', '.join(STEP_DIRS)}\n")
+    for name in present:
+        shutil.rmtree(out / name)
     t_all = time.perf_counter()
     steps: dict[str, float] = {}
     cfg1, cfg2 = demo.stage_config("stage1", seed), demo.stage_config("stage2", seed)

@@ -7,7 +7,8 @@ One path for ``m3det eval`` and the validation inside ``m3det train``:
    to the frame's original radar frame (``radar_aug`` undone);
 2. filter: the protocol's output filter (:func:`m3det.evaluation.filters.filter_detections`);
 3. write: one ``<frame_id>.txt`` per evaluated frame, empty when nothing was detected
-   (:func:`m3det.evaluation.kitti_format.write_detections`, readable by the official devkits);
+   (:func:`m3det.evaluation.kitti_format.write_detections`, readable by the official devkits); only files m3det
+   wrote there are replaced (:mod:`m3det.evaluation.det_folder`);
 4. score: the files are read back and scored against the frames' label files exactly as ``m3det score`` does
    (:func:`m3det.evaluation.scoring.score_labels`).
 """
@@ -32,7 +33,8 @@ from m3det.engine.frames import FrameDataset, SkipLog, make_loader
 from m3det.engine.sampler import EpochBatchSampler
 from m3det.errors import DataError
 from m3det.evaluation.filters import filter_detections
-from m3det.evaluation.kitti_format import read_label_folder, write_detections
+from m3det.evaluation.det_folder import write_detection_folder
+from m3det.evaluation.kitti_format import read_label_folder
 from m3det.evaluation.scoring import ScoreReport, score_labels
 from m3det.geometry.boxes import wrap_angle
 from m3det.geometry.transforms import transform_boxes
@@ -107,22 +109,18 @@ def predict_frames(model: nn.Module, ds: KittiLayoutDataset, frame_ids: Sequence
 
 
 def write_frame_detections(out_dir: str | Path, predictions: dict[str, tuple[Boxes3D, object]], cfg: Config,
-                           protocol: str | None = None) -> dict[str, int]:
+                           protocol: str | None = None, protected: Sequence[str | Path] = (),
+                           owned: bool = False) -> dict[str, int]:
     """Filter each frame's boxes for the protocol and write ``out_dir/<frame_id>.txt``; ``{frame_id: kept}``.
 
-    Stale ``*.txt`` files of frames not in ``predictions`` are removed first: the evaluated frames are the files.
+    The files m3det wrote there before for frames not in ``predictions`` are removed: the evaluated frames are the
+    files. Files m3det did not write are never touched (``protected``, ``owned``:
+    :func:`m3det.evaluation.det_folder.write_detection_folder`).
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for old in out_dir.glob("*.txt"):
-        if old.stem not in predictions:
-            old.unlink()
-    kept = {}
-    for fid, (boxes, calib) in predictions.items():
-        boxes = filter_detections(boxes, calib, cfg.data, cfg.evaluation, protocol)
-        write_detections(out_dir, fid, boxes, calib)
-        kept[fid] = len(boxes)
-    return kept
+    filtered = {fid: (filter_detections(boxes, calib, cfg.data, cfg.evaluation, protocol), calib)
+                for fid, (boxes, calib) in predictions.items()}
+    write_detection_folder(out_dir, filtered, protected, owned)
+    return {fid: len(boxes) for fid, (boxes, _) in filtered.items()}
 
 
 @dataclass
@@ -160,11 +158,13 @@ def headline(score: ScoreReport) -> dict[str, float]:
 
 def evaluate_split(model: nn.Module, ds: KittiLayoutDataset, frame_ids: Sequence[str], cfg: Config,
                    device: torch.device, det_dir: str | Path, predict: PredictFn = stage1_predict,
-                   progress: bool = True, desc: str = "eval") -> EvalReport:
-    """Predict, filter, write and score a split (module docstring).
+                   progress: bool = True, desc: str = "eval", owned: bool = False) -> EvalReport:
+    """Predict, filter, write and score a split (module docstring). ``owned``: ``det_dir`` is part of a run folder
+    (:func:`m3det.evaluation.det_folder.check_detection_folder`).
 
     Raises:
         DataError: a bad frame under ``on_error: raise``; a frame without a label file; no frame left to score.
+        OutputError: ``det_dir`` is one of the dataset's folders or holds files m3det did not write.
     """
     t0 = time.perf_counter()
     skip = SkipLog(cfg.data.on_error)
@@ -179,7 +179,7 @@ def evaluate_split(model: nn.Module, ds: KittiLayoutDataset, frame_ids: Sequence
         gt[fid] = labels
     if not preds:
         raise DataError(ds.root, f"no frame of the {len(frame_ids)} requested could be evaluated")
-    kept = write_frame_detections(det_dir, preds, cfg)
+    kept = write_frame_detections(det_dir, preds, cfg, protected=ds.source_folders(), owned=owned)
     det = read_label_folder(det_dir, sorted(preds), require_score=True)
     score = score_labels(gt, det, cfg.evaluation.protocol, cfg.evaluation)
     return EvalReport(score=score, det_dir=Path(det_dir), num_frames=len(preds), num_detections=sum(kept.values()),

@@ -85,7 +85,7 @@ def infer_clip(model: nn.Module, ds: KittiLayoutDataset, clip_name: str, cfg: Co
     clip = find_clip(ds, clip_name)
     skip = SkipLog(cfg.data.on_error)
     preds = predict_frames(model, ds, clip.frame_ids, cfg, device, predict, skip, progress, desc=f"infer {clip.name}")
-    kept = write_frame_detections(out_dir / "detections", preds, cfg)
+    kept = write_frame_detections(out_dir / "detections", preds, cfg, protected=ds.source_folders())
     for fid in tqdm(sorted(preds), desc="draw", disable=not progress, leave=False, dynamic_ncols=True):
         boxes, calib = preds[fid]
         frame = ds.read(fid)

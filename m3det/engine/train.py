@@ -264,7 +264,7 @@ class _Trainer:
         if self.ctx.is_main and self.val_ids:
             report = evaluate_split(self.evaluated, self.ds, self.val_ids, self.cfg, self.ctx.device,
                                     self.rd.val_detections, self.stage.predict, progress=self.progress,
-                                    desc=f"val epoch {self.epoch + 1}")
+                                    desc=f"val epoch {self.epoch + 1}", owned=True)
             self.skip.merge(report.skipped)
         D.barrier(self.ctx)
         if report is None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -235,13 +235,15 @@ def rescored_scores(ds, detections: Mapping[str, TrackerDetections], cfg) -> dic
 
 
 def write_continued_detections(ds, frames: list[FrameTracks], detections: Mapping[str, TrackerDetections], cfg,
-                               folder: str | Path) -> int:
+                               folder: str | Path, protected: Sequence[str | Path] = (), owned: bool = False) -> int:
     """Write :func:`continued_detections` of ``frames`` as ``folder/<frame_id>.txt`` (camera-frame KITTI lines, the
-    calibration of each frame read from ``ds``); returns the number of continued boxes written."""
-    from m3det.evaluation.kitti_format import write_detections
+    calibration of each frame read from ``ds``); returns the number of continued boxes written. Files of other
+    frames are left; only files m3det wrote are replaced; ``protected`` (and the dataset's folders) are never
+    written to (``owned``: :func:`m3det.evaluation.det_folder.write_detection_folder`)."""
+    from m3det.evaluation.det_folder import write_detection_folder
 
     calibs = {ft.frame_id: ds.read_calib(ft.frame_id) for ft in frames}
     boxes, continued = continued_detections(frames, detections, cfg, calibs, ds)
-    for fid, b in boxes.items():
-        write_detections(folder, fid, b, calibs[fid])
+    write_detection_folder(folder, {fid: (b, calibs[fid]) for fid, b in boxes.items()},
+                           [*ds.source_folders(), *protected], owned=owned, prune=False)
     return continued
