@@ -441,6 +441,9 @@ def run_accuracy(acc: AccuracyConfig, out: str | Path, device: str | None = None
 
 
 # ------------------------------------------------------------------------------------------------ command
+OUTPUTS = {"--out": "folder"}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3det.cli import positive_int
 
