@@ -270,7 +270,7 @@ CASES = [
          "not valid YAML", with_config("bad.yaml"), frame_level=False),
     Case("config_not_text", "vod", lambda r, t: write(t / "bad.yaml", b"data:\n  \xff\xfe: 1\n"),
          "not UTF-8 text", with_config("bad.yaml"), frame_level=False),
-    Case("set_wrong_type", "vod", lambda r, t: config.resolve_preset("vod"),
+    Case("set_wrong_type", "vod", lambda r, t: "--set data.max_gap_s=soon",  # the override is named, not the preset
          "data.max_gap_s: Input should be a valid number", with_set("data.max_gap_s=soon"), frame_level=False),
 ]
 
