@@ -103,16 +103,18 @@ def check_outputs(args: argparse.Namespace) -> None:
     Raises:
         OutputError: naming the option, the path and what was expected.
     """
-    from m3det.io import check_output_path, refuse_input
+    from m3det.io import check_output_path, refuse_input, refuse_inside
 
     outputs, flags = getattr(args, "_outputs", {}), getattr(args, "_flags", {})
-    inputs = []
+    inputs, folders = [], []
     for dest, value in vars(args).items():
         if dest.startswith("_") or flags.get(dest) in outputs:
             continue
         for v in value if isinstance(value, list) else [value]:
-            if isinstance(v, str) and v and os.path.isfile(v):  # only an existing file can be overwritten
+            if isinstance(v, str) and v and os.path.isfile(v):  # an existing file can be overwritten
                 inputs.append((flags.get(dest, dest), v))
+            elif isinstance(v, str) and v and os.path.isdir(v):  # and so can the files of a folder read
+                folders.append((flags.get(dest, dest), v))
     for option, kind in outputs.items():
         value = getattr(args, next((d for d, o in flags.items() if o == option), ""), None)
         if value is None:
@@ -120,6 +122,7 @@ def check_outputs(args: argparse.Namespace) -> None:
         check_output_path(option, value, kind)
         if kind == "file":
             refuse_input(option, value, inputs)
+            refuse_inside(option, value, folders)
 
 
 def build_parser() -> argparse.ArgumentParser:

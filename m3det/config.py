@@ -681,13 +681,16 @@ def resolve_preset(path: str | Path) -> Path:
 
 
 def _resolve_base(path: Path, base: Any) -> Path:
-    """The file ``base:`` of ``path`` names: a preset name (``vod``), else a path relative to ``path``'s folder,
-    else one in the presets folder (so a copied preset's ``base: vod.yaml`` still finds the packaged one)."""
+    """The file ``base:`` of ``path`` names: a preset name (``vod``), else a path relative to ``path``'s folder (a bare
+    name ``common`` also as ``common.yaml`` there), else one in the presets folder (so a copied preset's ``base:
+    vod.yaml`` still finds the packaged one)."""
     if not isinstance(base, str) or not base.strip():
         raise ConfigError(f"{path}: base: expected a preset name or a YAML file path, got {base!r}")
     b = Path(base)
-    named = [PRESETS_DIR / f"{base}.yaml"] if len(b.parts) == 1 and not b.suffix else []
-    for cand in (*named, path.parent / b, PRESETS_DIR / b):  # an absolute ``b`` stays itself
+    bare = len(b.parts) == 1 and not b.suffix
+    named = [PRESETS_DIR / f"{base}.yaml"] if bare else []
+    beside = [path.parent / b, *([path.parent / f"{base}.yaml"] if bare else [])]
+    for cand in (*named, *beside, PRESETS_DIR / b):  # an absolute ``b`` stays itself
         if cand.is_file():
             return cand
     raise ConfigError(f"{path}: base: {base!r} is neither a preset nor a file beside {path.name}")

@@ -63,6 +63,18 @@ def refuse_input(option: str, path: str | Path, inputs: Iterable[tuple[str, str 
             raise OutputError(f"{option} {path}: the same path as {name} {src}; it would overwrite the input")
 
 
+def refuse_inside(option: str, path: str | Path, folders: Iterable[tuple[str, str | Path]]) -> None:
+    """OutputError when the output file ``path`` of ``option`` would replace a file inside one of the ``folders`` read
+    (``(its option, folder)`` pairs), or add a ``.txt`` file (a frame's label or detection file) directly to one."""
+    path = Path(path)
+    for name, folder in folders:
+        folder = Path(folder)
+        if path.exists() and any(same_path(p, folder) for p in path.parents):
+            raise OutputError(f"{option} {path}: a file inside {name} {folder}; it would overwrite an input")
+        if same_path(path.parent, folder) and path.suffix == ".txt":
+            raise OutputError(f"{option} {path}: a .txt file in {name} {folder}, which is read as frames")
+
+
 @contextmanager
 def atomic_open(path: str | Path, mode: str = "w") -> Iterator[IO[Any]]:
     """Open a temporary file beside ``path``; on success it is fsynced and renamed to ``path``."""

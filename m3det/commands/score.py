@@ -48,17 +48,17 @@ def run(args: argparse.Namespace) -> int:
     result = report.result
     if args.devkit:
         from m3det.evaluation.devkit_oracle import (
-            coinciding_boxes,
+            aligned_with_gt,
             format_comparison,
             max_abs_difference,
             score_with_devkit,
         )
 
         kit = score_with_devkit(args.gt, args.det)
-        same = coinciding_boxes(args.gt, args.det)
-        print(format_comparison(result, kit, same))
+        aligned = aligned_with_gt(args.gt, args.det)
+        print(format_comparison(result, kit, aligned))
         result = {**result, "devkit": kit, "devkit_max_abs_difference": max_abs_difference(result, kit),
-                  "devkit_coinciding_boxes": same}
+                  "devkit_aligned_boxes": aligned}
     if args.json:
         atomic_write_json(args.json, result)
         print(f"wrote {args.json}")

@@ -72,8 +72,6 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"data.dataset: {cfg.data.dataset!r} in the config, but {args.data} is read as {kind}")
     if args.amota and not args.gt:
         raise ConfigError("--amota scores the tracks against --gt DIR: pass --gt DIR")
-    if args.continuation and Path(args.continuation).resolve() == Path(args.det).resolve():
-        raise ConfigError(f"--continuation {args.continuation}: the folder of --det; it would overwrite the input")
     ds = open_dataset(args.data, cfg, dataset=kind, load_images=False)
     inputs = [*ds.source_folders(), *(p for p in (args.gt, args.det) if p)]  # never written to
     if args.continuation:

@@ -22,7 +22,7 @@ from m3det.evaluation.vod import REGIONS, VOD_CLASSES
 
 __all__ = ["DEVKIT_DEBUG_OFFSET", "DEVKIT_VERSION", "DEVKIT_KEYS", "devkit_available", "check_devkit",
            "write_devkit_detections", "run_devkit", "score_with_devkit", "max_abs_difference", "format_comparison",
-           "COINCIDE_TOLERANCE", "coinciding_boxes"]
+           "SAME_ROTATION_RAD", "aligned_with_gt"]
 
 DEVKIT_DEBUG_OFFSET = 0.01
 """What vod-tudelft 1.0.3 adds to detection boxes and rotations before its IoUs."""
@@ -107,25 +107,34 @@ def score_with_devkit(gt_dir: str | Path, det_dir: str | Path) -> dict:
                              f"{type(exc).__name__}: {exc}") from None
 
 
-COINCIDE_TOLERANCE = 1e-3
-"""Metres and radians: a detection whose location, size and ``rotation_y`` are each this close to a GT box of its
-frame *coincides* with it. The devkit's float32 rotated-box overlap breaks down on such pairs (their edges are
-collinear to float precision): for 200 random BEV boxes against themselves it gave an IoU below 0.9 for 197 (often
-0 or 1/3), for copies moved by 1e-5 for 21, by 1e-4 for 3, by 1e-3 for none (session 20)."""
+SAME_ROTATION_RAD = 1e-5
+"""A detection whose ``rotation_y`` equals, modulo 90 degrees, that of a GT box it may overlap to within this
+(files hold 6 decimals) is *aligned* with it: a copy of the label, or a copy moved along one of its edges. The
+devkit's float32 rotated-box overlap breaks down when two boxes' edges are collinear (session 20, against m3det's
+exact overlap, |difference| > 0.01: 294 of 300 random BEV boxes against themselves, often 0 or 1/3; 173 of 400
+copies moved 0.1-0.5 m along an edge; 25, 2 and 0 of 300 copies moved 1e-5, 1e-4 and 1e-3 m in a random
+direction). A detector's rotation, uniform against a label's, falls within it of the label's in 1.3e-5 of the pairs (2e-5 of a
+quarter turn)."""
 
 
-def coinciding_boxes(gt_dir: str | Path, det_dir: str | Path) -> int:
-    """How many detections coincide with a GT box of their frame (:data:`COINCIDE_TOLERANCE`): the devkit's 3D and
-    BEV figures are unreliable where there are any (scoring labels against themselves, say); m3det's are not."""
-    gts = read_label_folder(gt_dir)
+def aligned_with_gt(gt_dir: str | Path, det_dir: str | Path) -> int:
+    """How many detections are aligned with a GT box of their frame (:data:`SAME_ROTATION_RAD`; "may overlap": BEV
+    centres closer than the mean of the two boxes' diagonals): where there are any (scoring labels against
+    themselves, say) the devkit's 3D and BEV figures are unreliable; m3det's are not."""
+    dets = read_label_folder(det_dir, require_score=True)
+    gts = read_label_folder(gt_dir, frame_ids=[f for f in dets if (Path(gt_dir) / f"{f}.txt").is_file()])
+    quarter = np.pi / 2
     count = 0
-    for fid, det in read_label_folder(det_dir, require_score=True).items():
-        gt = gts.get(fid)
-        if gt is None or not len(gt) or not len(det):
+    for fid, gt in gts.items():
+        det = dets[fid]
+        if not len(gt) or not len(det):
             continue
-        d = np.column_stack([det.loc, det.dims_hwl, det.rotation_y])[:, None, :]
-        g = np.column_stack([gt.loc, gt.dims_hwl, gt.rotation_y])[None, :, :]
-        count += int((np.abs(d - g) <= COINCIDE_TOLERANCE).all(axis=2).any(axis=1).sum())
+        turn = np.abs(det.rotation_y[:, None] - gt.rotation_y[None, :]) % quarter
+        same = np.minimum(turn, quarter - turn) <= SAME_ROTATION_RAD
+        reach = (np.hypot(det.dims_hwl[:, 1], det.dims_hwl[:, 2])[:, None]
+                 + np.hypot(gt.dims_hwl[:, 1], gt.dims_hwl[:, 2])[None, :]) / 2
+        apart = np.hypot(det.loc[:, None, 0] - gt.loc[None, :, 0], det.loc[:, None, 2] - gt.loc[None, :, 2])
+        count += int((same & (apart < reach)).any(axis=1).sum())
     return count
 
 
@@ -134,10 +143,10 @@ def max_abs_difference(ours: dict, kit: dict) -> float:
     return max(abs(ours[region][key] - value) for region in kit for key, value in kit[region].items())
 
 
-def format_comparison(ours: dict, kit: dict, coinciding: int = 0) -> str:
+def format_comparison(ours: dict, kit: dict, aligned: int = 0) -> str:
     """Both evaluators' AP per region, class and metric, side by side, with their differences. The devkit reports
     no mAP: its mAP rows hold the mean of its three classes, marked ``*``, with no difference of their own.
-    ``coinciding`` (:func:`coinciding_boxes`) adds a warning line when above 0."""
+    ``aligned`` (:func:`aligned_with_gt`) adds a warning line when above 0."""
     lines = ["Official VoD devkit (vod-tudelft; its PyPI release's +0.01 debug offsets undone) on the same files",
              f"  {'region':<12} {'figure':<20} {'m3det':>8} {'devkit':>8} {'|diff|':>8}"]
     for region in REGIONS:
@@ -149,8 +158,9 @@ def format_comparison(ours: dict, kit: dict, coinciding: int = 0) -> str:
             lines.append(f"  {region:<12} {'mAP_' + m:<20} {ours[region]['mAP_' + m]:8.2f} {mean:7.2f}* {'-':>8}")
     lines.append("  * the devkit reports no mAP: the mean of its three classes")
     lines.append(f"  largest |difference|: {max_abs_difference(ours, kit):.2e} AP points")
-    if coinciding:
-        lines.append(f"  warning: {coinciding} detection(s) coincide with a ground-truth box (within "
-                     f"{COINCIDE_TOLERANCE:g} m / rad); the devkit's float32 rotated-box overlap is unreliable for "
-                     f"coinciding boxes, so its 3D and BEV figures are not a reference here")
+    if aligned:
+        lines.append(f"  warning: {aligned} detection(s) have the rotation of a ground-truth box they may overlap (to "
+                     f"{SAME_ROTATION_RAD:g} rad), as copies of the labels do; the devkit's float32 rotated-box "
+                     f"overlap is unreliable where edges are collinear, so its 3D and BEV figures are no reference "
+                     f"here")
     return "\n".join(lines)

@@ -104,6 +104,17 @@ def test_base_may_name_a_preset(tmp_path):
         config.load(tmp_path / "s.yaml")
 
 
+def test_a_bare_base_name_finds_a_yaml_file_beside(tmp_path):
+    """``base: common`` (no preset of that name) is ``common.yaml`` beside the file, as before presets had names."""
+    (tmp_path / "common.yaml").write_text("base: vod\nname: common\ntraining: {lr: 0.005}\n")
+    (tmp_path / "mine.yaml").write_text("base: common\nname: mine\n")
+    with pytest.raises(ConfigError, match="one level deep|has a base: of its own"):
+        config.load(tmp_path / "mine.yaml")  # common has a base itself: found, then the one-level rule
+    (tmp_path / "common.yaml").write_text((config.PRESETS_DIR / "vod.yaml").read_text() + "\n")
+    cfg = config.load(tmp_path / "mine.yaml")
+    assert cfg.name == "mine" and cfg.bev_grid_size() == config.load("vod").bev_grid_size()
+
+
 @pytest.mark.parametrize("value, problem", [
     ("5", "base: expected a preset name or a YAML file path, got 5"),
     ("[a]", "base: expected a preset name or a YAML file path, got ['a']"),

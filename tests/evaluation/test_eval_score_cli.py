@@ -135,8 +135,8 @@ def test_score_devkit_prints_both_evaluators_on_the_same_files(devkit, folders, 
     assert res["devkit"]["entire_area"]["Car_3d_all"] == 0.0
     assert 0.0 <= res["devkit_max_abs_difference"] < 0.01
     # the detections are the GT boxes themselves: the devkit's 1/3 overlap still passes the pedestrians' 0.25,
-    # but the command says its figures are no reference for coinciding boxes
-    assert res["devkit_coinciding_boxes"] == N_FULL and "41 detection(s) coincide" in printed
+    # but the command says its figures are no reference for boxes aligned with the GT
+    assert res["devkit_aligned_boxes"] == N_FULL and f"warning: {N_FULL} detection(s) have the rotation" in printed
     assert (det / f"{ids[0]}.txt").read_text() == before
     roi_row = next(ln for ln in printed.splitlines() if ln.split()[:2] == ["roi", "mAP_3d"])
     assert roi_row.split()[2:] == ["33.33", "33.33*", "-"]  # (100 + 0 + 0) / 3 for both; the devkit's is a mean

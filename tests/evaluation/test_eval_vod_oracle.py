@@ -17,9 +17,9 @@ import pytest
 from m3det.data.calib import read_calib
 from m3det.evaluation.bench import make_synthetic_set
 from m3det.evaluation.devkit_oracle import (
-    COINCIDE_TOLERANCE,
+    SAME_ROTATION_RAD,
     DEVKIT_KEYS,
-    coinciding_boxes,
+    aligned_with_gt,
     run_devkit,
     write_devkit_detections,
 )
@@ -167,41 +167,54 @@ def test_devkit_offsets_matter(devkit, tmp_path):
     assert max(abs(ours[r][k] - kit[r][k]) for r in kit for k in kit[r]) > TOLERANCE
 
 
-def test_coinciding_boxes_counts_copies_of_the_gt_only(tmp_path):
-    """Two GT pedestrians; detections: one copy of the first, one of the second moved by twice the tolerance, one
-    copy of the second in another frame (no GT there): one coincides."""
+def test_aligned_with_gt_counts_copies_and_edge_moved_copies_only(tmp_path):
+    """GT: two pedestrians (ry 0.3). Detections in frame 0: a copy of the first, a copy of the second moved 0.3 m
+    along its length (edges still collinear), the first turned by 10 SAME_ROTATION_RAD, the first's rotation 3 m away
+    (cannot overlap); in frame 1 (no GT) a copy: two are aligned. The second GT turned by a quarter turn is too."""
     P2 = np.array([[1495.468642, 0, 961.272442, 0], [0, 1495.468642, 624.89592, 0], [0, 0, 1, 0]])
 
-    def peds(locs):
-        loc, hwl = np.array(locs), np.tile([[1.73, 0.6, 0.8]], (len(locs), 1))
-        ry = np.full(len(locs), 0.3)
+    def peds(locs, ry):
+        loc, hwl = np.array(locs, float).reshape(-1, 3), np.tile([[1.73, 0.6, 0.8]], (len(locs), 1))
+        ry = np.asarray(ry, float)
         return objects(["Pedestrian"] * len(locs), loc, hwl, ry, image_boxes_from_camera(loc, hwl, ry, P2,
                                                                                           VOD_IMAGE_SIZE))
 
-    gt = write_folder(tmp_path / "gt", {"00000": peds([[0.0, 1.6, 10.0], [3.0, 1.6, 20.0]]), "00001": peds([])})
-    moved = 3.0 + 2 * COINCIDE_TOLERANCE
-    det = write_folder(tmp_path / "det", {"00000": as_detections(peds([[0.0, 1.6, 10.0], [moved, 1.6, 20.0]]),
-                                                                 [0.9, 0.8]),
-                                          "00001": as_detections(peds([[3.0, 1.6, 20.0]]), [0.7])})
-    assert coinciding_boxes(gt, det) == 1
+    a, b = [0.0, 1.6, 10.0], [3.0, 1.6, 20.0]
+    along = [b[0] + 0.3 * np.cos(0.3), 1.6, b[2] - 0.3 * np.sin(0.3)]  # the camera frame's length axis at ry
+    gt = write_folder(tmp_path / "gt", {"00000": peds([a, b], [0.3, 0.3]), "00001": peds([], [])})
+    dets = peds([a, along, a, [3.0, 1.6, 10.0]], [0.3, 0.3, 0.3 + 10 * SAME_ROTATION_RAD, 0.3])
+    det = write_folder(tmp_path / "det", {"00000": as_detections(dets, [0.9, 0.8, 0.7, 0.6]),
+                                          "00001": as_detections(peds([b], [0.3]), [0.7])})
+    assert aligned_with_gt(gt, det) == 2
+    quarter = write_folder(tmp_path / "det90", {"00000": as_detections(peds([b], [0.3 + np.pi / 2]), [0.5])})
+    assert aligned_with_gt(gt, quarter) == 1
 
 
-def test_the_devkit_overlap_of_identical_rotated_boxes_is_wrong(devkit):
-    """Why the warning exists: the devkit's BEV IoU of a rotated box with itself is far from 1 where m3det's is 1;
-    an axis-aligned box, and a copy moved by the tolerance, come out right in both."""
+def test_the_devkit_overlap_of_aligned_rotated_boxes_is_wrong(devkit):
+    """Why the warning exists: the devkit's BEV IoU of a rotated box with itself, and with a copy moved along its
+    length, is far from m3det's exact one; an axis-aligned copy, and a copy moved 1 mm in a general direction, come
+    out right."""
     import torch
     from vod.evaluation.kitti_official_evaluate import bev_box_overlap
 
     from m3det.geometry.iou import bev_iou
 
-    box = np.array([[10.0, 20.0, 4.0, 1.6, 0.3]])  # the devkit's x, z, l, w, ry
+    def ours(x):  # the devkit's camera-frame (x, z, l, w, ry) as m3det's (x, y, z, l, w, h, yaw): yaw = -ry
+        return torch.tensor([[x[0, 0], x[0, 1], 0.0, x[0, 2], x[0, 3], 1.0, -x[0, 4]]], dtype=torch.float64)
+
+    box = np.array([[10.0, 20.0, 4.0, 1.6, 0.3]])
+    assert bev_iou(ours(box), ours(box))[0, 0].item() == pytest.approx(1.0, abs=1e-9)
     assert bev_box_overlap(box, box.copy())[0, 0] < 0.5
-    ours = torch.tensor([[10.0, 20.0, 0.0, 4.0, 1.6, 1.5, 0.3]], dtype=torch.float64)  # x, y, z, l, w, h, yaw
-    assert bev_iou(ours, ours)[0, 0].item() == pytest.approx(1.0, abs=1e-9)
+    # copies slid s along the length (IoU (4 - s) / (4 + s) by hand) or across (1.6 - s) / (1.6 + s): m3det gets
+    # every one, the devkit 22 of these 42 wrong by more than 0.01 (measured; deterministic float32)
+    wrong = 0
+    for s in np.linspace(0.1, 0.5, 21):
+        for angle, side in ((-0.3, 4.0), (-0.3 + np.pi / 2, 1.6)):
+            slid = box + [[s * np.cos(angle), s * np.sin(angle), 0, 0, 0]]
+            assert bev_iou(ours(box), ours(slid))[0, 0].item() == pytest.approx((side - s) / (side + s), abs=1e-9)
+            wrong += abs(bev_box_overlap(box, slid)[0, 0] - (side - s) / (side + s)) > 0.01
+    assert wrong >= 10
     flat = box * [1, 1, 1, 1, 0]
     assert bev_box_overlap(flat, flat.copy())[0, 0] == pytest.approx(1.0, abs=1e-5)
-    # moved 1 mm along x: offsets 1e-3 cos 0.3 along the length, 1e-3 sin 0.3 across, so by hand IoU = I / (2A - I)
-    # with I = (4 - 0.000955)(1.6 - 0.000296): 0.99915
-    moved = box + [[COINCIDE_TOLERANCE, 0, 0, 0, 0]]
-    inter = (4.0 - COINCIDE_TOLERANCE * np.cos(0.3)) * (1.6 - COINCIDE_TOLERANCE * np.sin(0.3))
-    assert bev_box_overlap(box, moved)[0, 0] == pytest.approx(inter / (2 * 6.4 - inter), abs=1e-4)
+    moved = box + [[1e-3 * np.cos(1.0), 1e-3 * np.sin(1.0), 0, 0, 0]]
+    assert bev_box_overlap(box, moved)[0, 0] == pytest.approx(bev_iou(ours(box), ours(moved))[0, 0].item(), abs=1e-3)

@@ -149,6 +149,26 @@ def test_track_continuation_never_overwrites_the_gt_folder(data, tmp_path, capsy
     assert (cont / MANIFEST).is_file() and len(list(cont.glob("*.txt"))) == 2 * TINY_SYNTH["frames"]
 
 
+def test_an_output_file_never_replaces_a_file_of_a_folder_read(data, tmp_path, capsys):
+    """``score --json`` naming a label file of its own --gt folder (it used to replace it with JSON), or a new .txt in
+    it (a frame that is not one), is refused before scoring; a new JSON file beside the labels is fine."""
+    gt, det = tmp_path / "gt", tmp_path / "det"
+    shutil.copytree(labels_of(data), gt)
+    shutil.copytree(labels_of(data), det)
+    before = snapshot(gt)
+    label = sorted(gt.glob("*.txt"))[0]
+    for out, said in [(label, "it would overwrite an input"), (gt / "new.txt", "which is read as frames"),
+                      (det / "sub" / label.name, None)]:
+        argv = ["score", "--gt", str(gt), "--det", str(det), "--json", str(out)]
+        if said is None:  # a new file in a new sub-folder of an input folder overwrites nothing
+            assert main(argv) == 0 and json.loads(out.read_text())["entire_area"]
+            continue
+        assert main(argv) == 2
+        assert f"--json {out}: " in (line := one_error_line(capsys)) and said in line
+    assert snapshot(gt) == before
+    assert main(["score", "--gt", str(gt), "--det", str(det), "--json", str(gt / "score.json")]) == 0
+
+
 # ------------------------------------------------------------------------------------------- output path kinds
 FILE_OPTIONS = [
     ["score", "--gt", "G", "--det", "D", "--json", "{dir}"],

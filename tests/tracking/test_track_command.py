@@ -181,7 +181,8 @@ def test_continuation_adds_the_dropped_car_back_and_keeps_the_input(dropped_car,
             assert np.any(~old & (d < 1.0) & (got.names == "Car") & np.isclose(got.score, 0.5))
     assert kept > 0 and continued >= 1 and f"with {continued} continued tracks" in capsys.readouterr().out
     rc = main(["track", "--data", str(data), "--det", str(det), "--config", "synthetic", "--continuation", str(det)])
-    assert rc == 2 and "overwrite the input" in capsys.readouterr().err
+    assert rc == 2 and f"--continuation {det}: an input folder" in capsys.readouterr().err
+    assert {p.name: p.read_text() for p in det.glob("*.txt")} == before
 
 
 def test_rescore_blends_the_written_boxes_with_their_tracks_past(dropped_car, tmp_path, capsys):
