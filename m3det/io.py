@@ -63,16 +63,26 @@ def refuse_input(option: str, path: str | Path, inputs: Iterable[tuple[str, str 
             raise OutputError(f"{option} {path}: the same path as {name} {src}; it would overwrite the input")
 
 
+REPORT_SUFFIXES = (".json", ".md", ".png")
+"""What a command's file outputs are (``--json``, ``--markdown``, ``--plot``): one of these directly in a folder read
+is a report beside the inputs (a re-run replaces it), unless it is the dataset's ``clips.json``."""
+
+
 def refuse_inside(option: str, path: str | Path, folders: Iterable[tuple[str, str | Path]]) -> None:
-    """OutputError when the output file ``path`` of ``option`` would replace a file inside one of the ``folders`` read
-    (``(its option, folder)`` pairs), or add a ``.txt`` file (a frame's label or detection file) directly to one."""
+    """OutputError when the output file ``path`` of ``option`` would add a ``.txt`` file (a frame's label or
+    detection file) directly to one of the ``folders`` read (``(its option, folder)`` pairs), or replace a file
+    inside one, except a report (:data:`REPORT_SUFFIXES`) directly in it."""
+    from m3det.data.sidecar import SIDECAR_NAME
+
     path = Path(path)
     for name, folder in folders:
         folder = Path(folder)
-        if path.exists() and any(same_path(p, folder) for p in path.parents):
-            raise OutputError(f"{option} {path}: a file inside {name} {folder}; it would overwrite an input")
-        if same_path(path.parent, folder) and path.suffix == ".txt":
+        direct = same_path(path.parent, folder)
+        if direct and path.suffix == ".txt":
             raise OutputError(f"{option} {path}: a .txt file in {name} {folder}, which is read as frames")
+        report = direct and path.suffix in REPORT_SUFFIXES and path.name != SIDECAR_NAME
+        if path.exists() and not report and any(same_path(p, folder) for p in path.parents):
+            raise OutputError(f"{option} {path}: a file inside {name} {folder}; it would overwrite an input")
 
 
 @contextmanager

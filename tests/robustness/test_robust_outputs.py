@@ -157,7 +157,8 @@ def test_an_output_file_never_replaces_a_file_of_a_folder_read(data, tmp_path, c
     shutil.copytree(labels_of(data), det)
     before = snapshot(gt)
     label = sorted(gt.glob("*.txt"))[0]
-    for out, said in [(label, "it would overwrite an input"), (gt / "new.txt", "which is read as frames"),
+    (data / "radar" / "notes.json").write_text("{}")
+    for out, said in [(label, "which is read as frames"), (gt / "new.txt", "which is read as frames"),
                       (det / "sub" / label.name, None)]:
         argv = ["score", "--gt", str(gt), "--det", str(det), "--json", str(out)]
         if said is None:  # a new file in a new sub-folder of an input folder overwrites nothing
@@ -166,7 +167,13 @@ def test_an_output_file_never_replaces_a_file_of_a_folder_read(data, tmp_path, c
         assert main(argv) == 2
         assert f"--json {out}: " in (line := one_error_line(capsys)) and said in line
     assert snapshot(gt) == before
-    assert main(["score", "--gt", str(gt), "--det", str(det), "--json", str(gt / "score.json")]) == 0
+    for _ in range(2):  # a report beside the labels, replaced by a re-run
+        assert main(["score", "--gt", str(gt), "--det", str(det), "--json", str(gt / "score.json")]) == 0
+    # inside a dataset root read with --data: its sidecar, and any file deeper down, are inputs
+    for out in (data / "clips.json", data / "radar" / "notes.json"):
+        assert main(["track", "--data", str(data), "--det", str(det), "--unscored-ok", "--json", str(out)]) == 2
+        assert "it would overwrite an input" in one_error_line(capsys)
+    (data / "radar" / "notes.json").unlink()  # the module's shared dataset as it was
 
 
 # ------------------------------------------------------------------------------------------- output path kinds
