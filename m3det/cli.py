@@ -64,6 +64,7 @@ non_negative_float = _number(float, lambda v: v >= 0, "a finite number >= 0")
 probability = _number(float, lambda v: 0 <= v <= 1, "a number in [0, 1]")
 positive_int = _number(int, lambda v: v > 0, "an integer >= 1")
 non_negative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
+at_least_two = _number(int, lambda v: v >= 2, "an integer >= 2")
 
 
 class OrderedPair(argparse.Action):
@@ -92,8 +93,11 @@ def load_config(args: argparse.Namespace, default: str = "synthetic"):
 def record_outputs(parser: argparse.ArgumentParser, outputs: dict[str, str]) -> None:
     """Record on ``parser`` the output options of its command (``{option: "file" | "folder"}``) and the names of its
     options, for :func:`check_outputs`. Call it after the command's arguments are added."""
-    parser.set_defaults(_outputs=dict(outputs),
-                        _flags={a.dest: a.option_strings[0] for a in parser._actions if a.option_strings})
+    flags = {a.dest: a.option_strings[0] for a in parser._actions if a.option_strings}
+    unknown = sorted(set(outputs) - set(flags.values()))
+    if unknown:  # a misspelt OUTPUTS key would leave that output unchecked
+        raise ValueError(f"{parser.prog}: OUTPUTS names {unknown}, which are not its options")
+    parser.set_defaults(_outputs=dict(outputs), _flags=flags)
 
 
 def check_outputs(args: argparse.Namespace) -> None:

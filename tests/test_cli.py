@@ -95,12 +95,28 @@ def test_a_torchrun_rank_exits_at_once_with_its_code(tmp_path, world_size, final
      "export: error: argument --tolerance: expected a finite number > 0, got '0'"),
     (["ablate", "--table", "t", "--data", "D", "--out", "O", "--jobs", "0"],
      "ablate: error: argument --jobs: expected an integer >= 1, got '0'"),
+    (["synth", "--out", "O", "--workers", "0"], "synth: error: argument --workers: expected an integer >= 1, got '0'"),
+    (["bench", "soak", "--clip-frames", "1"],
+     "bench soak: error: argument --clip-frames: expected an integer >= 2, got '1'"),
 ], ids=lambda v: " ".join(v) if isinstance(v, list) else "")
 def test_bad_numeric_options_are_one_line_errors_at_parsing(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_:
         cli.main(argv)
     assert exit_.value.code == 2
     assert capsys.readouterr().err.splitlines() == [f"m3det {message}"]
+
+
+def test_a_misspelt_outputs_key_fails_when_the_parser_is_built():
+    """An OUTPUTS key that is not one of the command's options would leave that output unchecked."""
+    import argparse
+
+    from m3det.cli import record_outputs
+
+    parser = argparse.ArgumentParser(prog="m3det x")
+    parser.add_argument("--json")
+    record_outputs(parser, {"--json": "file"})
+    with pytest.raises(ValueError, match=r"OUTPUTS names \['--jsn'\]"):
+        record_outputs(parser, {"--jsn": "file"})
 
 
 def test_numeric_option_types_keep_valid_values():

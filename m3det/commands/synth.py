@@ -23,13 +23,15 @@ REPORT_CLASSES = ("Car", "Pedestrian", "Cyclist", "Truck", "truck")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3det.cli import positive_int
+
     parser.add_argument("--out", metavar="DIR", help="folder to write the dataset to (not with --report)")
     parser.add_argument("--report", metavar="ROOT", nargs="+",
                         help="instead of generating: print the realism and temporal statistics of these roots "
                              "(writes no dataset: --out and --overwrite are refused with it)")
     parser.add_argument("--json", metavar="FILE", help="with --report: also write the figures as JSON (refused "
                                                        "without --report)")
-    parser.add_argument("--workers", type=int, default=DEFAULT_WORKERS,
+    parser.add_argument("--workers", type=positive_int, default=DEFAULT_WORKERS,
                         help=f"processes generating clips in parallel; the output does not depend on it "
                              f"(default: {DEFAULT_WORKERS})")
     parser.add_argument("--overwrite", action="store_true",
@@ -58,8 +60,6 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--json FILE writes the figures of --report ROOT; pass --report ROOT or drop --json")
     if not args.out:
         raise ConfigError("m3det synth: --out DIR is required (or --report ROOT)")
-    if args.workers < 1:
-        raise ConfigError("m3det synth: --workers must be at least 1")
     from m3det.data.synthetic.generate import generate
 
     def progress(done: int, total: int) -> None:

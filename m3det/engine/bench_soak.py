@@ -37,12 +37,12 @@ UNTRAINED_DETECTIONS = 12
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3det.cli import add_config_arguments, positive_int
+    from m3det.cli import add_config_arguments, at_least_two, positive_int
 
     add_config_arguments(parser, default="tiny")
     parser.add_argument("--frames", type=positive_int, default=5000, help="frames to stream (default 5000)")
     parser.add_argument("--clips", type=positive_int, default=2, help="synthetic clips to cycle through (default 2)")
-    parser.add_argument("--clip-frames", type=int, default=10, help="frames per synthetic clip (default 10)")
+    parser.add_argument("--clip-frames", type=at_least_two, default=10, help="frames per synthetic clip (default 10)")
     parser.add_argument("--continuous", action="store_true",
                         help="join the passes into one clip that never resets (the caps alone bound memory)")
     parser.add_argument("--checkpoint", metavar="STAGE2", help="stage-2 checkpoint (default: seeded untrained model)")
@@ -127,11 +127,8 @@ def run(args: argparse.Namespace) -> int:
     from m3det.data.synthetic.config import SynthConfig
     from m3det.data.synthetic.generate import generate
     from m3det.engine.stream import M3Detector
-    from m3det.errors import ConfigError
     from m3det.io import atomic_write_json
 
-    if args.clip_frames < 2:
-        raise ConfigError(f"--clip-frames {args.clip_frames}: expected an integer >= 2")
     overrides = list(args.overrides or [])
     if args.checkpoint is None and not any(s.startswith("model.head.init_prior=") for s in overrides):
         from m3det.engine.bench_speed import random_load_overrides
