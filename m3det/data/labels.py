@@ -166,5 +166,5 @@ def check_track_ids(track_ids: np.ndarray, path: str | Path | None, remedy: str)
     ids, counts = np.unique(np.asarray(track_ids), return_counts=True)
     if len(ids) and counts.max() > 1:
         i = int(np.argmax(counts))
-        raise DataError(path, f"label field 2 gives track id {ids[i]} to {counts[i]} objects: expected a per-object "
+        raise DataError(path, f"label field 2 gives track id {ids[i]:g} to {counts[i]} objects: expected a per-object "
                               f"track id ({remedy})")

@@ -297,6 +297,7 @@ def _named(spec: str) -> tuple[str, str]:
 
 def run(args: argparse.Namespace) -> int:
     from m3det.cli import load_config
+    from m3det.data.labels import check_track_ids
     from m3det.data.registry import open_dataset
     from m3det.engine.stream import stream_order
     from m3det.evaluation.kitti_format import read_label_folder
@@ -310,8 +311,10 @@ def run(args: argparse.Namespace) -> int:
     fids = ds.frame_ids(args.split or cfg.training.val_split, non_empty=True)
     clips = stream_order(ds, fids)
     ev = cfg.evaluation
-    objects = object_frames(clips, {f: lab for f in fids if (lab := ds.raw_labels(f)) is not None},
-                            cfg.data.classes, ev.misses_max_range)
+    labels = {f: lab for f in fids if (lab := ds.raw_labels(f)) is not None}
+    for f, lab in labels.items():  # a repeated id would look an object up in another one's past
+        check_track_ids(lab.field2, ds.label_file(f), "bench misses follows objects by it")
+    objects = object_frames(clips, labels, cfg.data.classes, ev.misses_max_range)
     score = cfg.model.head.score_threshold if args.score is None else args.score
     window = cfg.model.stage2.num_frames - 1 if args.window is None else args.window
     if window < 1:

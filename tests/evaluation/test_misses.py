@@ -87,6 +87,23 @@ def test_the_labels_as_detections_miss_nothing(tmp_path, capsys):
     assert "| all |" in capsys.readouterr().out
 
 
+def test_a_repeated_track_id_is_refused_naming_the_label_file(tmp_path, capsys):
+    """Field 2 set to 0 on every object (plain KITTI labels): the look-back would pair an object with another's past."""
+    from m3det.data.synthetic.config import SynthConfig
+    from m3det.data.synthetic.generate import generate
+
+    generate(SynthConfig(clips=1, frames=3, seed=0, image_width=320, image_height=200), tmp_path / "d", overwrite=True)
+    labels_dir = tmp_path / "d" / "radar" / "training" / "label_2"
+    first = sorted(labels_dir.glob("*.txt"))[0]
+    rows = [ln.split() for ln in first.read_text().splitlines() if ln.strip()]
+    assert len(rows) >= 2
+    first.write_text("".join(" ".join([r[0], "0", *r[2:]]) + "\n" for r in rows))
+    assert main(["bench", "misses", "--data", str(tmp_path / "d"), "--split", "train", "--det",
+                 str(labels_dir)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and str(first) in err and f"track id 0 to {len(rows)} objects" in err
+
+
 def test_a_missing_detection_file_or_folder_is_named_as_such(dropped_car, tmp_path, capsys):
     """Not as a missing label file: the labels are there, the detection file is not."""
     import shutil
