@@ -34,13 +34,17 @@ def _output_problem(path: Path, kind: str) -> str | None:
     return None
 
 
+def named_path(option: str, path: str | Path) -> str:
+    """``"--out runs/x"`` for an error message; the path alone when no option gave it."""
+    return f"{option} {path}" if option else str(path)
+
+
 def check_output_path(option: str, path: str | Path, kind: str) -> Path:
     """``path`` as a Path; OutputError naming ``option`` when it cannot be written as a ``kind`` ("file"/"folder")."""
     path = Path(path)
     problem = _output_problem(path, kind)
     if problem:
-        where = f"{option} {path}" if option else str(path)
-        raise OutputError(f"{where}: {problem}; expected a {kind} path")
+        raise OutputError(f"{named_path(option, path)}: {problem}; expected a {kind} path")
     return path
 
 

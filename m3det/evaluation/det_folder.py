@@ -16,17 +16,13 @@ from typing import Iterable, Mapping
 
 from m3det.errors import OutputError
 from m3det.evaluation.kitti_format import write_detections
-from m3det.io import atomic_write_json, check_output_path, same_path
+from m3det.io import atomic_write_json, check_output_path, named_path, same_path
 from m3det.structures import Boxes3D
 
 __all__ = ["MANIFEST", "MANIFEST_FORMAT", "check_detection_folder", "write_detection_folder"]
 
 MANIFEST = ".m3det-detections.json"
 MANIFEST_FORMAT = "m3det-detections/1"
-
-
-def _where(folder: Path, option: str) -> str:
-    return f"{option} {folder}" if option else str(folder)
 
 
 def check_detection_folder(folder: str | Path, protected: Iterable[str | Path] = (), option: str = "",
@@ -45,7 +41,7 @@ def check_detection_folder(folder: str | Path, protected: Iterable[str | Path] =
     folder = check_output_path(option, folder, "folder")
     for p in protected:
         if same_path(folder, p):
-            raise OutputError(f"{_where(folder, option)}: an input folder (its files would be replaced by "
+            raise OutputError(f"{named_path(option, folder)}: an input folder (its files would be replaced by "
                               "detections); choose another folder")
     if not folder.is_dir():
         return set()
@@ -63,7 +59,7 @@ def check_detection_folder(folder: str | Path, protected: Iterable[str | Path] =
     if owned:
         return set(txt)
     if txt:
-        raise OutputError(f"{_where(folder, option)}: holds {len(txt)} .txt file(s) ({txt[0]}"
+        raise OutputError(f"{named_path(option, folder)}: holds {len(txt)} .txt file(s) ({txt[0]}"
                           f"{', ...' if len(txt) > 1 else ''}) and no {MANIFEST}, so they are not known to be "
                           "m3det's detections (or are an older m3det's); choose a new or empty folder")
     return set()

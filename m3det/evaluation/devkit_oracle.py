@@ -122,7 +122,7 @@ def aligned_with_gt(gt_dir: str | Path, det_dir: str | Path) -> int:
     centres closer than the mean of the two boxes' diagonals): where there are any (scoring labels against
     themselves, say) the devkit's 3D and BEV figures are unreliable; m3det's are not."""
     dets = read_label_folder(det_dir, require_score=True)
-    gts = read_label_folder(gt_dir, frame_ids=[f for f in dets if (Path(gt_dir) / f"{f}.txt").is_file()])
+    gts = read_label_folder(gt_dir, frame_ids=list(dets))  # scoring has already required each of them
     quarter = np.pi / 2
     count = 0
     for fid, gt in gts.items():
