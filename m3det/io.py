@@ -17,7 +17,7 @@ from typing import IO, Any, Iterable, Iterator
 from m3det.errors import OutputError
 
 __all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "check_output_path",
-           "same_path", "refuse_input"]
+           "named_path", "read_file_list", "refuse_input", "refuse_inside", "same_path", "write_file_list"]
 
 
 def _output_problem(path: Path, kind: str) -> str | None:
@@ -137,3 +137,28 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 def atomic_write_json(path: str | Path, obj: Any, indent: int = 2) -> None:
     atomic_write_text(path, json.dumps(obj, indent=indent, sort_keys=False) + "\n")
+
+
+def write_file_list(path: str | Path, fmt: str, names: Iterable[str], key: str = "files") -> None:
+    """A manifest of the files m3det wrote in a folder (``{"format": fmt, key: [sorted names]}``), atomically: what
+    a later run may replace or remove there, and nothing else."""
+    atomic_write_json(path, {"format": fmt, key: sorted(names)})
+
+
+def read_file_list(path: str | Path, fmt: str, key: str = "files") -> list[str]:
+    """The names in a :func:`write_file_list` manifest.
+
+    Raises:
+        ValueError: the file cannot be read, is not JSON, or is not a manifest of format ``fmt`` with a list of
+            names under ``key`` (the reason, for the caller's message).
+    """
+    try:
+        obj = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(str(exc)) from None
+    if not isinstance(obj, dict) or obj.get("format") != fmt:
+        raise ValueError(f"format is not {fmt!r}")
+    names = obj.get(key)
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise ValueError(f"{key!r} is not a list of names")
+    return names

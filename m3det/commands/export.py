@@ -50,7 +50,7 @@ def _real_batches(cfg, root: str):
     ds = open_dataset(root, cfg)
     pipe = Pipeline(cfg, train=False)
     ids = ds.frame_ids()
-    samples = [pipe(ds.read(f)) for f in ids[:3]]
+    samples = [pipe(ds.read(f, labels=False)) for f in ids[:3]]  # the graph takes no targets
     return [collate(samples[:1])] + ([collate(samples[1:])] if len(samples) > 1 else [])
 
 

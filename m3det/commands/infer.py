@@ -24,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
     from pathlib import Path
 
     from m3det.commands._model_args import setup_model
@@ -38,4 +39,8 @@ def run(args: argparse.Namespace) -> int:
           f"-> {args.out}/detections, bev, image")
     for line in report.skipped.report():
         print(line)
+    if report.unlabelled:
+        first = min(report.unlabelled)
+        print(f"warning: {len(report.unlabelled)} frame(s) drawn without ground truth, their label file does not "
+              f"read; first: {report.unlabelled[first]}", file=sys.stderr)
     return 0

@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         )
 
         kit = score_with_devkit(args.gt, args.det)
-        aligned = aligned_with_gt(args.gt, args.det)
+        aligned = aligned_with_gt(report.gt, report.det)
         print(format_comparison(result, kit, aligned))
         result = {**result, "devkit": kit, "devkit_max_abs_difference": max_abs_difference(result, kit),
                   "devkit_aligned_boxes": aligned}

@@ -11,7 +11,7 @@ import argparse
 
 HELP = ("train a stage (stage1: the single-frame detector; stage2: the multi-frame stage from a stage-2 cache) on "
         "a dataset split; under torchrun with DDP")
-OUTPUTS = {"--out": "folder"}
+OUTPUTS = {"--out": "folder", "--resume": "folder"}  # a resumed run is written in place
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -16,12 +16,12 @@ import numpy as np
 
 from m3det.config import Config, DataConfig
 from m3det.data.calib import read_calib
-from m3det.data.labels import Field2, KittiLabels, read_labels, to_boxes3d
+from m3det.data.labels import Field2, KittiLabels, field2_values, read_labels, to_boxes3d
 from m3det.data.sensors import points_in_file, read_image_size, read_image_with_size, read_points
 from m3det.data.sequences import Clip, cut_clip, sort_clips
 from m3det.data.sidecar import Sidecar, find_sidecar
 from m3det.errors import ConfigError, DataError
-from m3det.structures import Calibration, Frame
+from m3det.structures import Boxes3D, Calibration, Frame
 
 __all__ = ["KittiLayoutDataset", "resolve_data_config", "require_root"]
 
@@ -221,9 +221,18 @@ class KittiLayoutDataset(ABC):
         return self._files["label_2"].get(self._require(frame_id))
 
     def raw_labels(self, frame_id: str) -> KittiLabels | None:
-        """The frame's parsed label file (camera frame), or None when it has none."""
+        """The frame's parsed label file (camera frame), or None when it has none; field 2 checked as
+        ``label_field2`` reads it, as :meth:`read` does.
+
+        Raises:
+            DataError: the label file is malformed (naming it, the line and the field).
+        """
         path = self.label_file(frame_id)
-        return None if path is None else read_labels(path)
+        if path is None:
+            return None
+        labels = read_labels(path)
+        field2_values(labels, self.label_field2, path)
+        return labels
 
     def read_calib(self, frame_id: str, image_size: tuple[int, int] | None = None) -> Calibration:
         fid = self._require(frame_id)
@@ -232,8 +241,9 @@ class KittiLayoutDataset(ABC):
             raise DataError(self._files["velodyne"][fid], f"frame {fid} has no calib/{fid}.txt")
         return read_calib(path, image_size)
 
-    def read(self, frame_id: str) -> Frame:
-        """One frame: points, image (or its size only), calibration, pose, radar-frame labels, clip, time."""
+    def read(self, frame_id: str, labels: bool = True) -> Frame:
+        """One frame: points, image (or its size only), calibration, pose, radar-frame labels, clip, time.
+        ``labels`` False: the label file is not read (prediction: a malformed one cannot stop it)."""
         fid = self._require(frame_id)
         points = read_points(self._files["velodyne"][fid], self.point_features)
         image_path = self._files["image_2"].get(fid)
@@ -243,15 +253,26 @@ class KittiLayoutDataset(ABC):
         elif image_path is not None:
             size = read_image_size(image_path)
         calib = self.read_calib(fid, size)
-        labels, extras = None, {}
-        label_path = self.label_file(fid)
-        if label_path is not None:
-            raw = read_labels(label_path)
-            labels = to_boxes3d(raw, calib.T_camera_radar, self.label_field2, label_path)
-            if self.label_field2 == "truncated":
-                extras["truncated"] = raw.field2
+        boxes, extras = self.read_frame_labels(fid, calib) if labels else (None, {})
         clip = self.clip_of(fid)
         extras["split"] = clip.split
         return Frame(frame_id=fid, clip=clip.name, index=int(fid), time=self.time_of(fid), points=points,
                      point_features=self.point_features, calib=calib, image=image, image_path=image_path,
-                     pose=self._pose(fid, calib), labels=labels, lighting=clip.lighting, extras=extras)
+                     pose=self._pose(fid, calib), labels=boxes, lighting=clip.lighting, extras=extras)
+
+    def read_frame_labels(self, frame_id: str, calib: Calibration) -> tuple[Boxes3D | None, dict]:
+        """A frame's labels in the radar frame (None without a label file) and the extras they carry
+        (``truncated`` where field 2 is truncation).
+
+        Raises:
+            DataError: the label file is malformed (naming it, the line and the field).
+        """
+        extras: dict = {}
+        label_path = self.label_file(frame_id)
+        if label_path is None:
+            return None, extras
+        raw = read_labels(label_path)
+        boxes = to_boxes3d(raw, calib.T_camera_radar, self.label_field2, label_path)
+        if self.label_field2 == "truncated":
+            extras["truncated"] = raw.field2
+        return boxes, extras

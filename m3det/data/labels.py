@@ -135,6 +135,21 @@ def to_boxes3d(labels: KittiLabels, T_camera_radar: np.ndarray, field2: Field2,
     ``field2`` says how the second field is stored: ``moving`` (must be 0 or 1) fills ``moving``;
     ``track_id`` (must be a non-negative integer) fills ``track_ids``; ``truncated`` stores neither.
     """
+    moving, track_ids = field2_values(labels, field2, path)
+    boxes = camera_to_radar_boxes(labels.loc, labels.dims_hwl, labels.rotation_y, T_camera_radar)
+    return Boxes3D(boxes=boxes, names=labels.names, scores=labels.score, boxes_2d=labels.boxes_2d,
+                   track_ids=track_ids, occluded=labels.occluded, moving=moving)
+
+
+def field2_values(labels: KittiLabels, field2: Field2, path: str | Path | None = None
+                  ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``(moving, track_ids)`` from the second field as ``field2`` reads it (the other None; both None for
+    ``truncated``).
+
+    Raises:
+        DataError: a ``moving`` value other than 0 or 1, a ``track_id`` that is no non-negative integer (naming
+            the file and line).
+    """
     f2 = labels.field2
     moving = track_ids = None
     if field2 == "moving":
@@ -151,9 +166,7 @@ def to_boxes3d(labels: KittiLabels, T_camera_radar: np.ndarray, field2: Field2,
             raise DataError(path, f"label field 2 is {f2[i]:g}, not a non-negative integer track id",
                             line=int(labels.lines[i]))
         track_ids = f2.astype(np.int64)
-    boxes = camera_to_radar_boxes(labels.loc, labels.dims_hwl, labels.rotation_y, T_camera_radar)
-    return Boxes3D(boxes=boxes, names=labels.names, scores=labels.score, boxes_2d=labels.boxes_2d,
-                   track_ids=track_ids, occluded=labels.occluded, moving=moving)
+    return moving, track_ids
 
 
 def check_track_ids(track_ids: np.ndarray, path: str | Path | None, remedy: str) -> None:

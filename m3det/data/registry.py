@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 from m3det.config import Config, DataConfig
@@ -16,6 +17,8 @@ __all__ = ["open_dataset", "detect_dataset", "READERS"]
 
 READERS: dict[str, type[KittiLayoutDataset]] = {"vod": VoDDataset, "tj4d": TJ4DDataset}
 _VOD_FOLDERS = ("radar", "lidar", *RADAR_FOLDER_SPELLINGS)
+VOD_ID_DIGITS = 5
+_IDS_LOOKED_AT = 32  # file names read to tell the id width (a folder of thousands need not be listed whole)
 
 
 def detect_dataset(root: str | Path) -> str | None:
@@ -43,9 +46,23 @@ def detect_dataset(root: str | Path) -> str | None:
 
 def _vod_sensor_folder(root: Path) -> bool:
     """Whether a KITTI-style root (``training/velodyne``) is a VoD sensor folder such as ``radar/`` given in place of
-    its parent: by its name, or by per-frame pose files (TJ4DRadSet has none). Not by the .bin sizes: a frame of
-    N x 7 floats can also be a whole number of 8-float rows."""
-    return root.name in _VOD_FOLDERS or any((root / part / "pose").is_dir() for part in PARTS)
+    its parent: by its name, by per-frame pose files (TJ4DRadSet has none), or by its file names (VoD's frame ids
+    have five digits, TJ4DRadSet's six: ``SSFFFF``). Not by the .bin sizes: a frame of N x 7 floats can also be a
+    whole number of 8-float rows."""
+    if root.name in _VOD_FOLDERS or any((root / part / "pose").is_dir() for part in PARTS):
+        return True
+    stems = []
+    try:
+        with os.scandir(root / "training" / "velodyne") as it:
+            for entry in it:
+                stem, ext = os.path.splitext(entry.name)
+                if ext.lower() == ".bin":
+                    stems.append(stem)
+                    if len(stems) == _IDS_LOOKED_AT:
+                        break
+    except OSError:  # unreadable: the layout does not tell, the reader then names the folder
+        return False
+    return bool(stems) and all(len(s) == VOD_ID_DIGITS and s.isdigit() for s in stems)
 
 
 def open_dataset(root: str | Path, cfg: DataConfig | Config | None = None, *, dataset: str | None = None,
@@ -60,7 +77,8 @@ def open_dataset(root: str | Path, cfg: DataConfig | Config | None = None, *, da
         ConfigError: ``cfg`` is for another dataset type than the root's.
     """
     root = Path(root)
-    require_root(root)
+    if dataset is not None:  # else detect_dataset says when the root is no folder, before any config check
+        require_root(root)
     data = cfg.data if isinstance(cfg, Config) else cfg
     kind = dataset or detect_dataset(root) or (data.dataset if data is not None else None)
     if kind not in READERS:

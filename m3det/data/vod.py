@@ -118,10 +118,10 @@ class VoDDataset(KittiLayoutDataset):
             self._poses[fid] = None if path is None else read_pose_file(path)
         return self._poses[fid]
 
-    def read(self, frame_id: str) -> Frame:
+    def read(self, frame_id: str, labels: bool = True) -> Frame:
         """As the base reader; a frame without a pose file records where it was looked for
         (``extras["pose_path"]``), so that a consumer that needs the pose can name the file."""
-        frame = super().read(frame_id)
+        frame = super().read(frame_id, labels)
         if frame.pose is None:
             velodyne = self._files["velodyne"][frame.frame_id]
             frame.extras["pose_path"] = velodyne.parent.parent / "pose" / f"{frame.frame_id}.json"

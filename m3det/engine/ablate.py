@@ -429,10 +429,9 @@ def run_ablation(table_name: str, table: AblationTable, data: str | Path, out: s
         _train_or_resume(cfg1, data, out / "stage1", "stage1", device, progress)
         stage1 = out / "stage1" / "checkpoints" / "best.pt"
     else:
-        from m3det.engine.checkpoint import read_checkpoint
         from m3det.engine.restore import expect_stage
 
-        expect_stage(read_checkpoint(stage1), stage1, "stage1", "--stage1")
+        expect_stage(None, stage1, "stage1", "--stage1")
     stage1 = Path(stage1)
     cfg1, ds, val_ids = _open_val_split(stage1, data, overrides)
     n_seeds = seeds or table.seeds

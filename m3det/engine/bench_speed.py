@@ -113,7 +113,7 @@ def synthetic_clip(cfg: Config, frames: int, root: Path, seed: int = 0) -> list[
     generate(SynthConfig(clips=1, frames=frames, seed=seed, **size), root / "clip", overwrite=True)
     ds = open_dataset(root / "clip", cfg, load_images=Pipeline(cfg, train=False).use_camera)
     ids = ds.frame_ids()
-    return [ds.read(f) for f in ids]
+    return [ds.read(f, labels=False) for f in ids]
 
 
 def load_clip_frames(ds, frame_ids: Sequence[str], frames: int) -> list[Frame]:
@@ -124,7 +124,7 @@ def load_clip_frames(ds, frame_ids: Sequence[str], frames: int) -> list[Frame]:
     if not clips:
         raise ConfigError("bench speed: the split holds no frames")
     _, fids = max(clips, key=lambda c: len(c[1]))
-    return [ds.read(f) for f in fids[:frames]]
+    return [ds.read(f, labels=False) for f in fids[:frames]]  # streaming reads no labels
 
 
 def _sync(device: torch.device) -> None:
@@ -158,7 +158,7 @@ def measure_speed(model, frames: Sequence[Frame], cfg: Config, device: torch.dev
     t1, t2, tn, tracks = [], [], [], []
     parts: dict[str, list[float]] = {}
     for i, frame in enumerate(tqdm(frames, desc=desc, disable=not progress, leave=False, dynamic_ncols=True)):
-        unlabelled = frame.replace(labels=None)
+        unlabelled = frame.replace(labels=None)  # both paths time prediction (no targets built)
         _sync(device)
         a = time.perf_counter()
         sample = pipeline(unlabelled)
@@ -166,7 +166,7 @@ def measure_speed(model, frames: Sequence[Frame], cfg: Config, device: torch.dev
         _sync(device)
         b = time.perf_counter()
         timer = PartTimer(device)
-        model.step_outputs(frame, timer)
+        model.step_outputs(unlabelled, timer)
         _sync(device)
         c = time.perf_counter()
         past = history[-(n - 1):] if n > 1 else []

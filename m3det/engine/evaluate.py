@@ -175,7 +175,12 @@ def evaluate_split(model: nn.Module, ds: KittiLayoutDataset, frame_ids: Sequence
     preds = predict_frames(model, ds, frame_ids, cfg, device, predict, skip, progress, desc, SCORED)
     gt = {}
     for fid in list(preds):  # a stage that streams the frames itself (stage 2) predicts unlabelled ones too
-        labels = ds.raw_labels(fid)
+        try:  # prediction read no labels: a label file is first read here
+            labels = ds.raw_labels(fid)
+        except DataError as exc:
+            skip.handle([(fid, exc.path, exc.problem)])
+            del preds[fid]
+            continue
         if labels is None:
             skip.handle([(fid, *no_label_file(ds, fid, SCORED))])
             del preds[fid]

@@ -88,14 +88,14 @@ class FrameDataset(Dataset):
 
     def read(self, index: int) -> Frame:
         fid = self.frame_ids[index]
-        frame = self.ds.read(fid)
+        # prediction reads no labels: no targets, so a frame without labels batches with the others, and a
+        # malformed label file does not stop it
+        frame = self.ds.read(fid, labels=self.labels_for is not None)
         if self.needs_image and frame.image is None:
             raise DataError(self.ds.root, f"frame {fid} has no image (image_2/{fid}.jpg or .png), "
                                           "but the model's camera branch needs one")
         if frame.labels is None and self.labels_for is not None:
             raise DataError(*no_label_file(self.ds, fid, self.labels_for))
-        if self.labels_for is None:  # prediction: no targets, so a frame without labels batches with the others
-            frame.labels = None
         return frame
 
     def __getitem__(self, index: int) -> LoadedItem:

@@ -41,6 +41,8 @@ class InferReport:
     seconds: float
     out_dir: Path
     skipped: SkipLog = field(default_factory=SkipLog)
+    unlabelled: dict[str, str] = field(default_factory=dict)
+    """Frames drawn without their ground truth, with why (a label file that does not read)."""
 
 
 def find_clip(ds: KittiLayoutDataset, name: str) -> Clip:
@@ -86,8 +88,14 @@ def infer_clip(model: nn.Module, ds: KittiLayoutDataset, clip_name: str, cfg: Co
     skip = SkipLog(cfg.data.on_error)
     preds = predict_frames(model, ds, clip.frame_ids, cfg, device, predict, skip, progress, desc=f"infer {clip.name}")
     kept = write_frame_detections(out_dir / "detections", preds, cfg, protected=ds.source_folders())
+    unlabelled: dict[str, str] = {}
     for fid in tqdm(sorted(preds), desc="draw", disable=not progress, leave=False, dynamic_ncols=True):
         boxes, calib = preds[fid]
-        frame = ds.read(fid)
+        frame = ds.read(fid, labels=False)
+        try:  # the ground truth is only drawn: a malformed label file costs its frame the green boxes only
+            frame.labels = ds.read_frame_labels(fid, frame.calib)[0]
+        except DataError as exc:
+            unlabelled[fid] = str(exc)
         _draw(frame, filter_detections(boxes, calib, cfg.data, cfg.evaluation), cfg, out_dir)
-    return InferReport(clip.name, len(preds), sum(kept.values()), time.perf_counter() - t0, out_dir, skip)
+    return InferReport(clip.name, len(preds), sum(kept.values()), time.perf_counter() - t0, out_dir, skip,
+                       unlabelled)

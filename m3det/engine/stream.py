@@ -404,7 +404,7 @@ def stream_predict(model: M3Detector, ds, frame_ids: Sequence[str], cfg: Config,
     try:
         for fid in tqdm(order, desc=desc, disable=not progress, leave=False, dynamic_ncols=True):
             try:
-                frame = ds.read(fid)
+                frame = ds.read(fid, labels=False)  # prediction: a malformed label file does not stop it
                 with autocast_context(cfg.training.amp, device):
                     dets, batch, _ = model.step_outputs(frame)
             except DataError as exc:

@@ -10,13 +10,12 @@ files needs no manifest: folders written by older versions are scored as before.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Iterable, Mapping
 
 from m3det.errors import OutputError
 from m3det.evaluation.kitti_format import write_detections
-from m3det.io import atomic_write_json, check_output_path, named_path, same_path
+from m3det.io import check_output_path, named_path, read_file_list, same_path, write_file_list
 from m3det.structures import Boxes3D
 
 __all__ = ["MANIFEST", "MANIFEST_FORMAT", "check_detection_folder", "write_detection_folder"]
@@ -48,13 +47,11 @@ def check_detection_folder(folder: str | Path, protected: Iterable[str | Path] =
     manifest = folder / MANIFEST
     if manifest.is_file():
         try:
-            obj = json.loads(manifest.read_text())
-            if obj.get("format") != MANIFEST_FORMAT:
-                raise ValueError(f"format is not {MANIFEST_FORMAT!r}")
-            # plain file names only: a stale name is removed, and must not reach outside the folder
-            return {n for n in obj["files"] if isinstance(n, str) and n.endswith(".txt") and n == Path(n).name}
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            names = read_file_list(manifest, MANIFEST_FORMAT)
+        except ValueError as exc:
             raise OutputError(f"{manifest}: not a readable m3det detection manifest ({exc})") from None
+        # plain file names only: a stale name is removed, and must not reach outside the folder
+        return {n for n in names if n.endswith(".txt") and n == Path(n).name}
     txt = sorted(p.name for p in folder.glob("*.txt") if p.is_file())
     if owned:
         return set(txt)
@@ -91,4 +88,4 @@ def write_detection_folder(folder: str | Path, detections: Mapping[str, tuple[Bo
 
 
 def _write_manifest(folder: Path, names: set[str]) -> None:
-    atomic_write_json(folder / MANIFEST, {"format": MANIFEST_FORMAT, "files": sorted(names)})
+    write_file_list(folder / MANIFEST, MANIFEST_FORMAT, names)

@@ -13,9 +13,11 @@ import contextlib
 import io
 import tempfile
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
+from m3det.data.labels import KittiLabels
 from m3det.errors import M3DetError
 from m3det.evaluation.kitti_format import read_label_folder, write_label_file
 from m3det.evaluation.vod import REGIONS, VOD_CLASSES
@@ -117,16 +119,15 @@ direction). A detector's rotation, uniform against a label's, falls within it of
 quarter turn)."""
 
 
-def aligned_with_gt(gt_dir: str | Path, det_dir: str | Path) -> int:
+def aligned_with_gt(gts: Mapping[str, KittiLabels], dets: Mapping[str, KittiLabels]) -> int:
     """How many detections are aligned with a GT box of their frame (:data:`SAME_ROTATION_RAD`; "may overlap": BEV
     centres closer than the mean of the two boxes' diagonals): where there are any (scoring labels against
-    themselves, say) the devkit's 3D and BEV figures are unreliable; m3det's are not."""
-    dets = read_label_folder(det_dir, require_score=True)
-    gts = read_label_folder(gt_dir, frame_ids=list(dets))  # scoring has already required each of them
+    themselves, say) the devkit's 3D and BEV figures are unreliable; m3det's are not. ``gts`` and ``dets``: the
+    labels scored (:attr:`~m3det.evaluation.scoring.ScoreReport.gt`, ``.det``); frames of ``dets`` only count."""
     quarter = np.pi / 2
     count = 0
-    for fid, gt in gts.items():
-        det = dets[fid]
+    for fid, det in dets.items():
+        gt = gts[fid]
         if not len(gt) or not len(det):
             continue
         turn = np.abs(det.rotation_y[:, None] - gt.rotation_y[None, :]) % quarter

@@ -272,7 +272,7 @@ def format_coasting(c: CoastingCounts) -> str:
 
 # ------------------------------------------------------------------------------------------------ command
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3det.cli import add_config_arguments, probability
+    from m3det.cli import add_config_arguments, positive_int, probability
 
     add_config_arguments(parser, default="synthetic")
     parser.add_argument("--data", required=True, metavar="DIR", help="dataset root (its labels and clips)")
@@ -282,7 +282,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "with it (repeatable)")
     parser.add_argument("--score", type=probability, default=None,
                         help="lowest score of a detection that counts (default: model.head.score_threshold)")
-    parser.add_argument("--window", type=int, default=None,
+    parser.add_argument("--window", type=positive_int, default=None,
                         help="previous frames a miss may be found in (default: model.stage2.num_frames - 1)")
     parser.add_argument("--tracks", action="store_true",
                         help="also track the base set (the config's tracking section) and count the misses its "
@@ -307,6 +307,10 @@ def run(args: argparse.Namespace) -> int:
     if cfg.data.label_field2 != "track_id":
         raise ConfigError(f"bench misses: data.label_field2 is {cfg.data.label_field2!r}; it follows objects "
                           "through frames by track id, so it needs labels whose second field is one (track_id)")
+    window = cfg.model.stage2.num_frames - 1 if args.window is None else args.window
+    if window < 1:  # --window itself is checked by argparse
+        raise ConfigError(f"bench misses: model.stage2.num_frames is {cfg.model.stage2.num_frames}, so the bank holds "
+                          "no previous frame to find a miss in; pass --window N")
     ds = open_dataset(args.data, cfg, load_images=False)
     fids = ds.frame_ids(args.split or cfg.training.val_split, non_empty=True)
     clips = stream_order(ds, fids)
@@ -316,9 +320,6 @@ def run(args: argparse.Namespace) -> int:
         check_track_ids(lab.field2, ds.label_file(f), "bench misses follows objects by it")
     objects = object_frames(clips, labels, cfg.data.classes, ev.misses_max_range)
     score = cfg.model.head.score_threshold if args.score is None else args.score
-    window = cfg.model.stage2.num_frames - 1 if args.window is None else args.window
-    if window < 1:
-        raise ConfigError(f"bench misses: --window must be at least 1, got {window}")
     sets = [_named(s) for s in args.det]
     flags = {name: found(objects, read_label_folder(path, fids, require_score=True), score, ev.misses_match_distance)
              for name, path in sets}

@@ -6,7 +6,7 @@ a file, empty when nothing was detected, or its GT silently drops out of the eva
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Mapping, Sequence
 
@@ -35,12 +35,15 @@ class ScoreReport:
         result: the JSON-ready result (see :func:`~m3det.evaluation.vod.evaluate_vod`,
             :func:`~m3det.evaluation.tj4d.evaluate_tj4d`).
         max_range: TJ4DRadSet's evaluation range (for the table title).
+        gt, det: the labels scored (of the evaluated frames), for checks that read them again.
     """
 
     protocol: Protocol
     frame_ids: list[str]
     result: dict
     max_range: float
+    gt: Mapping[str, KittiLabels] = field(default_factory=dict, repr=False, compare=False)
+    det: Mapping[str, KittiLabels] = field(default_factory=dict, repr=False, compare=False)
 
     def table(self) -> str:
         if self.protocol == "vod":
@@ -92,7 +95,7 @@ def score_labels(gt: Mapping[str, KittiLabels], det: Mapping[str, KittiLabels], 
         result = evaluate_tj4d(gt, det, evaluation.tj4d_max_range, subsets)
     else:
         raise ValueError(f"unknown protocol {protocol!r} (expected 'vod' or 'tj4d')")
-    return ScoreReport(protocol, frame_ids, result, evaluation.tj4d_max_range)
+    return ScoreReport(protocol, frame_ids, result, evaluation.tj4d_max_range, gt, det)
 
 
 def score_folders(gt_dir: str | Path, det_dir: str | Path, protocol: Protocol, evaluation: EvaluationConfig,

@@ -114,7 +114,7 @@ def run_tracker(ds, detections: Mapping[str, TrackerDetections], cfg, world_fram
         tracker.reset()
         world.reset()
         for fid in fids:
-            frame = ds.read(fid)
+            frame = ds.read(fid, labels=False)  # its time and pose only
             out.append(FrameTracks(clip.name, fid, tracker.step(detections[fid], frame.time, world.pose(frame))))
     return out
 

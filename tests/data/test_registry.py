@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 
@@ -70,3 +72,18 @@ def test_vod_radar_folder_given_itself_is_not_read_as_tj4d(vod_copy, layout, tmp
     assert detect_dataset(renamed) == "vod"
     assert main(["inspect", str(renamed)]) == 2
     assert hint in capsys.readouterr().err
+    shutil.rmtree(renamed / "training" / "pose")  # nor pose files: its five-digit frame ids tell
+    assert detect_dataset(renamed) == "vod"
+    assert main(["inspect", str(renamed)]) == 2
+    assert hint in capsys.readouterr().err
+
+
+def test_a_kitti_root_of_six_digit_ids_is_tj4d(tmp_path):
+    """TJ4DRadSet's ids are six digits (SSFFFF); such a root without pose files is not taken for a VoD folder."""
+    velodyne = tmp_path / "scans" / "training" / "velodyne"
+    velodyne.mkdir(parents=True)
+    for fid in ("070070", "070071"):
+        (velodyne / f"{fid}.bin").write_bytes(np.zeros((8, 8), "<f4").tobytes())
+    assert detect_dataset(tmp_path / "scans") == "tj4d"
+    (velodyne / "01047.bin").write_bytes(b"")  # one five-digit name among them does not make it VoD
+    assert detect_dataset(tmp_path / "scans") == "tj4d"

@@ -195,6 +195,29 @@ def test_eval_names_the_frame_without_label_file_and_skips_it(stage1_checkpoint,
     assert f"{len(val_ids) - 1} frames" in out and "skipped 1 bad frame(s), 1 time(s)" in out
 
 
+@pytest.mark.parametrize("line, problem", [("Car 0 0 not a label\n", "label line has 6 fields, expected 15 or 16"),
+                                           ("Car 0.5 0 0 0 0 10 10 1.5 1.6 3.9 1 1.7 10 0\n",
+                                            "label field 2 is 0.5, not a non-negative integer track id")])
+def test_eval_reads_the_labels_to_score_only_and_skips_a_malformed_one(stage1_checkpoint, tiny_data, tmp_path,
+                                                                       capsys, line, problem):
+    """Prediction reads no label file, so a malformed one is first read to score, and is then a bad frame
+    (field 2 checked as data.label_field2 reads it): an error naming the file, or skipped under on_error: skip."""
+    root = _copy(tiny_data, tmp_path / "data")
+    val_ids = _split(root, "val")
+    bad = _label(root, val_ids[2])
+    bad.write_text(line)
+    args = ["eval", "--checkpoint", str(stage1_checkpoint), "--data", str(root), "--split", "val", "--no-progress",
+            "--set", "training.eval_batch_size=4", "--out", str(tmp_path / "det")]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"m3det eval: error: {bad}") and problem in err and \
+        err.endswith("(data.on_error: skip would leave bad frames out)") and "\n" not in err, err
+    assert main([*args, "--set", "data.on_error=skip"]) == 0
+    out = capsys.readouterr().out
+    assert f"{len(val_ids) - 1} frames" in out and "skipped 1 bad frame(s), 1 time(s)" in out
+    assert sorted(p.stem for p in (tmp_path / "det").glob("*.txt")) == sorted(set(val_ids) - {val_ids[2]})
+
+
 def test_an_empty_split_is_one_clean_error(stage1_checkpoint, tiny_data, tmp_path, capsys):
     """eval, train, cache and bench misses refuse a split file that lists no frame with the same message."""
     root = _copy(tiny_data, tmp_path / "data").resolve()

@@ -9,6 +9,7 @@ import sys
 import textwrap
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -245,3 +246,36 @@ def test_a_checkpoint_of_the_other_stage_is_named_by_its_option(tmp_path, tiny_d
                  ["infer", "--stage", "stage1", "--checkpoint", str(s2), "--data", str(tiny_data), "--clip", "x",
                   "--out", str(tmp_path / "i")]):
         assert _cli_error(argv, capsys).endswith(f": error: --checkpoint {s2}: {needs1}")
+
+
+def test_a_checkpoints_stage_and_config_are_read_once_per_version_of_the_file(tmp_path, stage_checkpoints,
+                                                                              monkeypatch):
+    """An ablation asks for its stage 1's config once per row: the file is read again only when it changed."""
+    import os
+
+    from m3det.engine import restore
+
+    reads = []
+    real = restore.read_checkpoint
+    monkeypatch.setattr(restore, "read_checkpoint", lambda p, *a, **k: reads.append(p) or real(p, *a, **k))
+    restore._head.cache_clear()
+    s1, s2 = stage_checkpoints
+    restore.expect_stage(None, s1, "stage1", "--stage1")
+    a = restore.checkpoint_config(s1, ["training.seed=3"])
+    b = restore.checkpoint_config(s1)
+    assert len(reads) == 1 and a.training.seed == 3 and b.training.seed != 3
+    with pytest.raises(CheckpointError, match="this is a stage2 checkpoint"):
+        restore.expect_stage(None, s2, "stage1", "--stage1")
+    assert len(reads) == 2
+    s2.replace(s1)  # s1 is now a stage-2 checkpoint: another version of the file
+    st = s1.stat()
+    os.utime(s1, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
+    with pytest.raises(CheckpointError, match="this is a stage2 checkpoint"):
+        restore.expect_stage(None, s1, "stage1", "--stage1")
+    assert len(reads) == 3
+    with pytest.raises(CheckpointError, match="checkpoint not found"):
+        restore.checkpoint_config(tmp_path / "missing.pt")
+    monkeypatch.chdir(tmp_path)  # errors name the path as it was given, not its resolved form
+    Path("notes.pt").write_text("hash: abc\n")
+    with pytest.raises(CheckpointError, match=r"^notes\.pt: not an m3det checkpoint: it looks like a text file"):
+        restore.checkpoint_config("notes.pt")

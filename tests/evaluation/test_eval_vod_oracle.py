@@ -185,9 +185,11 @@ def test_aligned_with_gt_counts_copies_and_edge_moved_copies_only(tmp_path):
     dets = peds([a, along, a, [3.0, 1.6, 10.0]], [0.3, 0.3, 0.3 + 10 * SAME_ROTATION_RAD, 0.3])
     det = write_folder(tmp_path / "det", {"00000": as_detections(dets, [0.9, 0.8, 0.7, 0.6]),
                                           "00001": as_detections(peds([b], [0.3]), [0.7])})
-    assert aligned_with_gt(gt, det) == 2
+    report = score_folders(gt, det, "vod", EvaluationConfig(protocol="vod"))  # the labels score reads, once
+    assert aligned_with_gt(report.gt, report.det) == 2
     quarter = write_folder(tmp_path / "det90", {"00000": as_detections(peds([b], [0.3 + np.pi / 2]), [0.5])})
-    assert aligned_with_gt(gt, quarter) == 1
+    report = score_folders(gt, quarter, "vod", EvaluationConfig(protocol="vod"))
+    assert sorted(report.gt) == ["00000"] and aligned_with_gt(report.gt, report.det) == 1
 
 
 def test_the_devkit_overlap_of_aligned_rotated_boxes_is_wrong(devkit):

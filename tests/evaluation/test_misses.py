@@ -70,6 +70,19 @@ def test_labels_without_track_ids_are_refused(tmp_path, capsys):
     assert "label_field2" in err and "track_id" in err and "Traceback" not in err
 
 
+def test_a_window_of_no_frame_is_refused_before_the_data_is_read(tmp_path, capsys):
+    missing = tmp_path / "no_such_data"  # never opened: both mistakes are told first
+    with pytest.raises(SystemExit) as exit_:
+        main(["bench", "misses", "--data", str(missing), "--det", str(tmp_path), "--window", "0"])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.strip() == ("m3det bench misses: error: argument --window: expected an integer "
+                                               ">= 1, got '0'")
+    assert main(["bench", "misses", "--data", str(missing), "--det", str(tmp_path),
+                 "--set", "model.stage2.num_frames=1"]) == 2
+    assert capsys.readouterr().err.strip() == ("m3det bench: error: bench misses: model.stage2.num_frames is 1, so "
+                                               "the bank holds no previous frame to find a miss in; pass --window N")
+
+
 def test_the_labels_as_detections_miss_nothing(tmp_path, capsys):
     import json
 

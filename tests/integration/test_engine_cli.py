@@ -88,6 +88,30 @@ def test_infer_writes_detections_and_overlays_for_a_clip(run_dir, data, tmp_path
                  "--clip", "no_such_clip", "--out", str(out)]) == 2
 
 
+def test_infer_goes_on_past_a_malformed_label_file(run_dir, data, tmp_path, capsys):
+    """Labels are only drawn by infer: a label file that does not read costs its frame the ground truth in the
+    pictures (with a warning naming the file), not the run; the detections equal those of the intact data."""
+    import shutil
+
+    run, _ = run_dir
+    broken = tmp_path / "broken"
+    shutil.copytree(data, broken)
+    clip = open_dataset(broken).clips()[0]
+    bad = broken / "radar" / "training" / "label_2" / f"{clip.frame_ids[1]}.txt"
+    bad.write_text("Car 0 0 this is not a label line\n")
+    outs = {}
+    for name, root in (("intact", data), ("broken", broken)):
+        outs[name] = tmp_path / name / "infer"
+        assert main(["infer", "--checkpoint", str(run / "checkpoints" / "last.pt"), "--data", str(root),
+                     "--clip", clip.name, "--out", str(outs[name]), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: 1 frame(s) drawn without ground truth" in err and str(bad) in err
+    for fid in clip.frame_ids:
+        assert (outs["broken"] / "detections" / f"{fid}.txt").read_text() == \
+            (outs["intact"] / "detections" / f"{fid}.txt").read_text()
+        assert (outs["broken"] / "bev" / f"{fid}.png").is_file()
+
+
 def test_loading_is_strict_unless_allow_partial(run_dir, data, tmp_path, capsys):
     run, _ = run_dir
     ckpt = str(run / "checkpoints" / "best.pt")
@@ -108,3 +132,8 @@ def test_resume_argument_errors(run_dir, capsys):
     assert "drop --config" in capsys.readouterr().err
     assert main(["train", "--config", "tiny", "--data", str(run)]) == 2
     assert "--out RUN_DIR are required" in capsys.readouterr().err
+    metrics = run / "metrics.jsonl"  # a file of the run given in its place: checked before anything is read
+    before = metrics.read_bytes()
+    assert main(["train", "--resume", str(metrics)]) == 2
+    assert capsys.readouterr().err.strip() == f"m3det train: error: --resume {metrics}: is a file; expected a folder path"
+    assert metrics.read_bytes() == before

@@ -312,7 +312,7 @@ def test_frame_level_problems_are_skippable(case: Case, copies, tmp_path):
     else:  # no images there: the radar-only detector
         cfg = config.load("tj4d", overrides + ["model.detector=radar_only"])
     ds = open_dataset(root, cfg)
-    item = FrameDataset(ds, [fid], Pipeline(cfg, train=False), seed=0)[0]
+    item = FrameDataset(ds, [fid], Pipeline(cfg, train=False), seed=0, labels_for="to score against")[0]
     assert item.sample is None and item.error is not None
     path, problem = item.error
     assert path == str(bad) and case.problem.split(": ", 1)[-1].lstrip(":0123456789 ") in problem

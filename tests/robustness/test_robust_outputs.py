@@ -273,6 +273,20 @@ def test_synth_overwrite_replaces_only_a_folder_of_its_own(tmp_path, capsys):
     (legacy / SYNTH_MANIFEST).unlink()
     assert main(["synth", "--out", str(legacy), "--overwrite", "--clips", "1", "--frames", "2", "--quiet"]) == 2
     assert SYNTH_MANIFEST in one_error_line(capsys) and (legacy / "clips.json").is_file()
+    (root / SYNTH_MANIFEST).write_text('{"format": "m3det-detections/1", "files": []}')  # another tool's manifest
+    with pytest.raises(DataError, match="unreadable manifest .format is not 'm3det-synth/1'"):
+        generate(cfg, root, overwrite=True)
+    assert (root / "clips.json").is_file()
+
+
+def test_a_detection_manifest_of_another_kind_is_refused(tmp_path, capsys):
+    folder = tmp_path / "det"
+    folder.mkdir()
+    (folder / "00000.txt").write_text("mine")
+    (folder / MANIFEST).write_text(json.dumps({"format": "m3det-synth/1", "entries": ["00000.txt"]}))
+    with pytest.raises(OutputError, match="not a readable m3det detection manifest .format is not"):
+        write_detection_folder(folder, {})
+    assert (folder / "00000.txt").read_text() == "mine"
 
 
 @pytest.mark.parametrize("argv, refused", [(["--report", "{root}", "--out", "{tmp}/x"], "drop --out"),

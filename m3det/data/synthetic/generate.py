@@ -10,7 +10,6 @@ every file and folder generated: ``overwrite`` replaces only a folder that holds
 
 from __future__ import annotations
 
-import json
 import multiprocessing
 import os
 import shutil
@@ -33,7 +32,7 @@ from m3det.data.synthetic.world import Scene, World, make_world
 from m3det.data.synthetic.writer_tj4d import TJ4DWriter
 from m3det.data.synthetic.writer_vod import VoDWriter
 from m3det.errors import DataError
-from m3det.io import atomic_write_json
+from m3det.io import read_file_list, write_file_list
 
 __all__ = ["ClipPlan", "SimFrame", "plan_clips", "simulate_clip", "generate", "GenerationSummary", "WRITERS"]
 
@@ -199,8 +198,8 @@ def _prepare_target(out: Path, overwrite: bool) -> None:
             raise DataError(out, f"refusing to overwrite: no {MANIFEST}, so not known to be a dataset m3det synth "
                                  "generated (an older m3det's has none: delete it yourself)")
         try:
-            generated = set(json.loads((out / MANIFEST).read_text())["entries"])
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+            generated = set(read_file_list(out / MANIFEST, MANIFEST_FORMAT, key="entries"))
+        except ValueError as exc:
             raise DataError(out / MANIFEST, f"refusing to overwrite: unreadable manifest ({exc})") from None
         # the whole folder is replaced: it may hold nothing m3det synth did not write
         foreign = sorted(set(_entries(out)) - generated - {MANIFEST})
@@ -263,7 +262,7 @@ def generate(cfg: SynthConfig, out: str | Path, workers: int = 1, overwrite: boo
                  for p in plans]
         write_sidecar(tmp / SIDECAR_NAME, dataset=cfg.layout, clips=clips, label_field2="track_id",
                       frame_period_s=cfg.frame_period_s)
-        atomic_write_json(tmp / MANIFEST, {"format": MANIFEST_FORMAT, "entries": sorted(_entries(tmp))})
+        write_file_list(tmp / MANIFEST, MANIFEST_FORMAT, _entries(tmp), key="entries")
         if out.exists():
             old = out.parent / f".{out.name}.old-{os.getpid()}"
             out.rename(old)
