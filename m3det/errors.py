@@ -27,10 +27,14 @@ class DataError(M3DetError):
         self.path = None if path is None else str(path)
         self.problem = problem
         self.line = line
-        where = self.path or "<input>"
-        if line is not None:
-            where = f"{where}:{line}"
-        super().__init__(f"{where}: {problem}")
+        super().__init__(f"{self.site or '<input>'}: {problem}")
+
+    @property
+    def site(self) -> str | None:
+        """``path`` or ``path:line``: where the problem is, for passing on with ``problem`` (a skip log's entry)."""
+        if self.path is None or self.line is None:
+            return self.path
+        return f"{self.path}:{self.line}"
 
     def __reduce__(self):
         # rebuilt from its own fields, so it crosses process boundaries (ablate --jobs workers)

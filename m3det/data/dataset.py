@@ -220,9 +220,10 @@ class KittiLayoutDataset(ABC):
         """The frame's label file, or None when it has none."""
         return self._files["label_2"].get(self._require(frame_id))
 
-    def raw_labels(self, frame_id: str) -> KittiLabels | None:
+    def raw_labels(self, frame_id: str, check_field2: bool = True) -> KittiLabels | None:
         """The frame's parsed label file (camera frame), or None when it has none; field 2 checked as
-        ``label_field2`` reads it, as :meth:`read` does.
+        ``label_field2`` reads it, as :meth:`read` does (``check_field2`` False: a summary that only counts
+        classes, which must also show a dataset whose field 2 the config reads wrongly).
 
         Raises:
             DataError: the label file is malformed (naming it, the line and the field).
@@ -231,7 +232,8 @@ class KittiLayoutDataset(ABC):
         if path is None:
             return None
         labels = read_labels(path)
-        field2_values(labels, self.label_field2, path)
+        if check_field2:
+            field2_values(labels, self.label_field2, path)
         return labels
 
     def read_calib(self, frame_id: str, image_size: tuple[int, int] | None = None) -> Calibration:

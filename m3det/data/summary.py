@@ -68,7 +68,7 @@ def dataset_summary(ds: KittiLayoutDataset) -> dict:
     labels: Counter[str] = Counter()
     labelled = 0
     for f in ids:
-        raw = ds.raw_labels(f)
+        raw = ds.raw_labels(f, check_field2=False)  # class counts only
         if raw is not None:
             labelled += 1
             labels.update(str(n) for n in raw.names)

@@ -172,20 +172,25 @@ def evaluate_split(model: nn.Module, ds: KittiLayoutDataset, frame_ids: Sequence
     """
     t0 = time.perf_counter()
     skip = SkipLog(cfg.data.on_error)
-    preds = predict_frames(model, ds, frame_ids, cfg, device, predict, skip, progress, desc, SCORED)
-    gt = {}
-    for fid in list(preds):  # a stage that streams the frames itself (stage 2) predicts unlabelled ones too
-        try:  # prediction read no labels: a label file is first read here
+    # the ground truth first, so that a bad label file stops the run (or is skipped) before any prediction (the
+    # stream reads no label file; stage 1's batches carry the labels, read again, that a test's oracle predicts from)
+    gt, malformed = {}, set()
+    for fid in frame_ids:
+        try:
             labels = ds.raw_labels(fid)
         except DataError as exc:
-            skip.handle([(fid, exc.path, exc.problem)])
-            del preds[fid]
+            skip.handle([(fid, exc.site, exc.problem)])
+            malformed.add(fid)
             continue
         if labels is None:
             skip.handle([(fid, *no_label_file(ds, fid, SCORED))])
-            del preds[fid]
             continue
         gt[fid] = labels
+    # a stage that streams the frames itself (stage 2) still streams the unlabelled ones: later frames' history
+    streams = getattr(predict, "predict_frames", None) is not None
+    wanted = [f for f in frame_ids if (f not in malformed if streams else f in gt)]
+    preds = predict_frames(model, ds, wanted, cfg, device, predict, skip, progress, desc, SCORED)
+    preds = {f: p for f, p in preds.items() if f in gt}
     if not preds:
         raise DataError(ds.root, f"no frame of the {len(frame_ids)} requested could be evaluated")
     kept = write_frame_detections(det_dir, preds, cfg, protected=ds.source_folders(), owned=owned)

@@ -104,7 +104,7 @@ class FrameDataset(Dataset):
         try:
             sample = self.pipeline(self.read(index), rng)
         except DataError as exc:  # returned, not raised: path and problem survive worker processes intact
-            return LoadedItem(index, fid, error=(exc.path, exc.problem))
+            return LoadedItem(index, fid, error=(exc.site, exc.problem))
         return LoadedItem(index, fid, sample=sample)
 
 

@@ -69,3 +69,23 @@ def test_errors_are_one_line_and_exit_2(capsys, vod_root, argv, needle):
 def test_unknown_layout(capsys, tmp_path):
     assert main(["inspect", str(tmp_path)]) == 2
     assert "cannot tell the dataset type" in capsys.readouterr().err
+
+
+def test_the_dataset_summary_counts_labels_whose_field_2_the_reader_would_refuse(capsys, tmp_path):
+    """The summary only counts classes: a dataset whose clips.json says field 2 is a 0/1 moving flag while its
+    labels hold track ids (which reading a frame refuses) is still summarised, so that inspect shows what is there."""
+    from m3det.data.synthetic.config import SynthConfig
+    from m3det.data.synthetic.generate import generate
+
+    root = generate(SynthConfig(clips=1, frames=3, seed=0, image_width=320, image_height=200), tmp_path / "d").root
+    sidecar = root / "clips.json"
+    obj = json.loads(sidecar.read_text())
+    obj["label_field2"] = "moving"
+    sidecar.write_text(json.dumps(obj))
+    labels = sorted((root / "radar" / "training" / "label_2").glob("*.txt"))
+    ids = {float(line.split()[2]) for p in labels for line in p.read_text().splitlines()}
+    assert ids - {0.0, 1.0}  # track ids beyond 0/1: the frame reader refuses them as moving flags
+    assert main(["inspect", str(root), "--frame", labels[0].stem]) == 2
+    assert "not a 0/1 moving flag" in capsys.readouterr().err
+    s = _json(capsys, root)
+    assert sum(s["labels"].values()) == sum(len(p.read_text().splitlines()) for p in labels)

@@ -198,10 +198,10 @@ def test_eval_names_the_frame_without_label_file_and_skips_it(stage1_checkpoint,
 @pytest.mark.parametrize("line, problem", [("Car 0 0 not a label\n", "label line has 6 fields, expected 15 or 16"),
                                            ("Car 0.5 0 0 0 0 10 10 1.5 1.6 3.9 1 1.7 10 0\n",
                                             "label field 2 is 0.5, not a non-negative integer track id")])
-def test_eval_reads_the_labels_to_score_only_and_skips_a_malformed_one(stage1_checkpoint, tiny_data, tmp_path,
-                                                                       capsys, line, problem):
-    """Prediction reads no label file, so a malformed one is first read to score, and is then a bad frame
-    (field 2 checked as data.label_field2 reads it): an error naming the file, or skipped under on_error: skip."""
+def test_eval_checks_the_labels_first_and_skips_a_malformed_one(stage1_checkpoint, tiny_data, tmp_path, capsys,
+                                                                 line, problem):
+    """Evaluation reads the label files to score before it predicts; a malformed one is a bad frame (field 2
+    checked as data.label_field2 reads it): an error naming the file, or skipped under on_error: skip."""
     root = _copy(tiny_data, tmp_path / "data")
     val_ids = _split(root, "val")
     bad = _label(root, val_ids[2])

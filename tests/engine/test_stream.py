@@ -71,6 +71,41 @@ def test_stage1_runs_exactly_once_per_frame_streaming_and_in_eval(model_cfg_ds, 
         handle.remove()
 
 
+def test_stage2_eval_checks_the_labels_before_streaming(world, model_cfg_ds, tmp_path):
+    """A malformed label file stops a stage-2 evaluation before any frame is streamed (naming the file and line);
+    under on_error: skip the frame is neither streamed nor scored, a frame without labels is streamed (history
+    for the next ones) but not scored, and every other frame is scored."""
+    import shutil
+
+    from m3det.errors import DataError
+
+    model, cfg, _ = model_cfg_ds
+    data = tmp_path / "data"
+    shutil.copytree(world.data, data)
+    ds = open_dataset(data, cfg, load_images=True)
+    val = ds.frame_ids("val")
+    label_dir = data / "radar" / "training" / "label_2"
+    bad = label_dir / f"{val[3]}.txt"
+    bad.write_text(bad.read_text().splitlines()[0] + "\nCar 0.5 0 0 0 0 10 10 1.5 1.6 3.9 1 1.7 10 0\n")
+    (label_dir / f"{val[5]}.txt").unlink()
+    ds = open_dataset(data, cfg, load_images=True)
+    predict = get_stage("stage2").predict
+    calls, handle = count_stage1_calls(model)
+    try:
+        with pytest.raises(DataError, match=rf"{bad.name}:2: label field 2 is 0.5, not a non-negative integer"):
+            evaluate_split(model, ds, val, cfg, torch.device("cpu"), tmp_path / "det", predict, progress=False)
+        assert calls == []
+        skip_cfg = cfg.model_copy(update={"data": cfg.data.model_copy(update={"on_error": "skip"})})
+        report = evaluate_split(model, ds, val, skip_cfg, torch.device("cpu"), tmp_path / "det", predict,
+                                progress=False)
+        assert sorted(calls) == sorted(set(val) - {val[3]})
+        assert report.num_frames == len(val) - 2 and set(report.skipped.counts) == {val[3], val[5]}
+        assert f"{bad}:2: label field 2 is 0.5" in report.skipped.messages[val[3]]
+        assert sorted(p.stem for p in (tmp_path / "det").glob("*.txt")) == sorted(set(val) - {val[3], val[5]})
+    finally:
+        handle.remove()
+
+
 def test_a_new_clip_a_time_gap_or_a_step_back_resets_the_bank_and_the_tracker(model_cfg_ds):
     model, cfg, ds = model_cfg_ds
     a, b = ds.clips()[:2]

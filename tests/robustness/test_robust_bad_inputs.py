@@ -315,7 +315,9 @@ def test_frame_level_problems_are_skippable(case: Case, copies, tmp_path):
     item = FrameDataset(ds, [fid], Pipeline(cfg, train=False), seed=0, labels_for="to score against")[0]
     assert item.sample is None and item.error is not None
     path, problem = item.error
-    assert path == str(bad) and case.problem.split(": ", 1)[-1].lstrip(":0123456789 ") in problem
+    # the site: the file, with the line where the reader names one (kept in the skip log's message)
+    assert (path == str(bad) or path.startswith(f"{bad}:")) and \
+        case.problem.split(": ", 1)[-1].lstrip(":0123456789 ") in problem
     log = SkipLog("skip")
     log.handle([(fid, path, problem)])
     assert log.total == 1 and str(bad) in log.messages[fid]
