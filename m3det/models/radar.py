@@ -137,6 +137,8 @@ class PillarEncoder(nn.Module):
         x = torch.cat(feats, dim=1)
         for layer in self.layers:
             x = layer(x, pil.point_pillar, K)
-        canvas = points.new_zeros(batch_size, g.rows, g.cols, self.out_channels)
-        canvas[pil.coords[:, 0], pil.coords[:, 1], pil.coords[:, 2]] = x
-        return canvas.permute(0, 3, 1, 2).contiguous()
+        # written in place as [B, C, rows, cols] (the advanced indices around the slice take x's [K, C] rows):
+        # no channels-last canvas to permute and copy afterwards
+        canvas = points.new_zeros(batch_size, self.out_channels, g.rows, g.cols)
+        canvas[pil.coords[:, 0], :, pil.coords[:, 1], pil.coords[:, 2]] = x.to(canvas.dtype)
+        return canvas
